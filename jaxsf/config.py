@@ -1,0 +1,309 @@
+"""Configuration: frozen dataclasses holding every default of ``shared/SPEC.md``.
+
+Every dataclass validates itself at construction and raises a ``ValueError``
+that names the offending field and its allowed range.  Configuration objects
+are hashable, so they can be passed as *static* arguments to jitted
+functions; everything that must be traced (surface coefficients, weights,
+states) lives in array pytrees built from them (see :mod:`jaxsf.params`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Tuple
+
+MODEL_KINDS = ("quadratic", "rbfn", "ground_truth")
+HORIZONS = (1, 2, 5, 10, 15, 20, 30, 40, 50)
+
+
+def _finite(name: str, value: float) -> None:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+
+def _positive(name: str, value: float, *, strict: bool = True, upper: float = math.inf) -> None:
+    _finite(name, value)
+    ok = (value > 0 if strict else value >= 0) and value <= upper
+    if not ok:
+        lo = "(0" if strict else "[0"
+        raise ValueError(f"{name} must be in {lo}, {upper}], got {value!r}")
+
+
+def _tuple_of(name: str, values, n: int | None = None) -> Tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in values)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a sequence of numbers, got {values!r}") from exc
+    if n is not None and len(values) != n:
+        raise ValueError(f"{name} must have length {n}, got {len(values)}")
+    for i, v in enumerate(values):
+        _finite(f"{name}[{i}]", v)
+    return values
+
+
+def _int_in(name: str, value, lo: int, hi: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def _set(obj, name, value):
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """UR10, standard DH (SPEC "Robot"), limits of Table I, UR masses."""
+
+    d: Tuple[float, ...] = (0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922)
+    a: Tuple[float, ...] = (0.0, -0.612, -0.5723, 0.0, 0.0, 0.0)
+    alpha: Tuple[float, ...] = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+    q_min: float = -2 * math.pi  # rad
+    q_max: float = 2 * math.pi  # rad
+    qd_max: float = 1.0  # rad/s, symmetric
+    u_max: float = 1.0  # rad/s^2, symmetric (qddot_ref)
+    masses: Tuple[float, ...] = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)  # kg
+    torque_limits: Tuple[float, ...] = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)  # N m
+    q_seed: Tuple[float, ...] = (-0.66, -2.30, -1.38, -1.03, 1.57, 0.91)  # rad
+
+    def __post_init__(self):
+        for name in ("d", "a", "alpha", "masses", "torque_limits", "q_seed"):
+            _set(self, name, _tuple_of(name, getattr(self, name), 6))
+        _finite("q_min", self.q_min)
+        _finite("q_max", self.q_max)
+        if not self.q_min < self.q_max:
+            raise ValueError(f"q_min must be < q_max, got [{self.q_min}, {self.q_max}]")
+        _positive("qd_max", self.qd_max)
+        _positive("u_max", self.u_max)
+        for i, m in enumerate(self.masses):
+            _positive(f"masses[{i}]", m)
+        for i, t in enumerate(self.torque_limits):
+            if not t > 0:
+                raise ValueError(f"torque_limits[{i}] must be in (0, inf], got {t}")
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    """Task frame and line laser (SPEC "Frames")."""
+
+    task_offset: float = 0.20  # m along the flange z axis
+    beam_x: Tuple[float, ...] = (-0.05, -0.025, 0.0, 0.025, 0.05)  # m, task frame
+    beam_y: float = 0.05  # m ahead of the task frame (direction of travel)
+    beam_z: float = -0.10  # m, i.e. emitted 10 cm above the task frame
+    laser_range: float = 0.40  # m
+    noise_sigma: float = 0.0  # m, Gaussian range noise (0: none)
+
+    def __post_init__(self):
+        _finite("task_offset", self.task_offset)
+        _set(self, "beam_x", _tuple_of("beam_x", self.beam_x))
+        if len(self.beam_x) < 1:
+            raise ValueError("beam_x must hold at least one beam")
+        _finite("beam_y", self.beam_y)
+        _finite("beam_z", self.beam_z)
+        _positive("laser_range", self.laser_range, upper=10.0)
+        _positive("noise_sigma", self.noise_sigma, strict=False, upper=1.0)
+
+    @property
+    def n_beams(self) -> int:
+        return len(self.beam_x)
+
+
+@dataclass(frozen=True)
+class SurfaceConfig:
+    """Ground-truth bicubic B-spline recipe and the surface frame (SPEC "Surfaces").
+
+    ``frame_rotation`` (row-major 3x3) and ``frame_translation`` give the
+    surface frame in the world: p_world = R p_surface + t (eq. 10).
+    """
+
+    h: float = 0.2  # m knot spacing
+    x0: float = 0.1  # m
+    y0: float = -1.2  # m
+    nx: int = 8
+    ny: int = 13
+    amplitude: float = 0.05  # m, half-range of the uniform coefficients
+    frame_rotation: Tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    frame_translation: Tuple[float, ...] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        _positive("h", self.h, upper=10.0)
+        _finite("x0", self.x0)
+        _finite("y0", self.y0)
+        _int_in("nx", self.nx, 1, 1000)
+        _int_in("ny", self.ny, 1, 1000)
+        _positive("amplitude", self.amplitude, strict=False, upper=1.0)
+        _set(self, "frame_rotation", _tuple_of("frame_rotation", self.frame_rotation, 9))
+        _set(self, "frame_translation", _tuple_of("frame_translation", self.frame_translation, 3))
+        r = [self.frame_rotation[3 * i:3 * i + 3] for i in range(3)]
+        for i in range(3):
+            for j in range(3):
+                dot = sum(r[k][i] * r[k][j] for k in range(3))
+                if abs(dot - (1.0 if i == j else 0.0)) > 1e-9:
+                    raise ValueError("frame_rotation must be a rotation matrix (orthonormal, det +1)")
+        det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+               - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+               + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
+        if abs(det - 1.0) > 1e-9:
+            raise ValueError("frame_rotation must be a rotation matrix (orthonormal, det +1)")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Task errors e_1..e_5 and stage cost (eqs. 13-18, 20)."""
+
+    weights: Tuple[float, ...] = (25.0, 5.0, 5.0, 25.0, 1.0)
+    lam: float = 1e-9  # input regularisation lambda
+    x_ref: float = 0.7  # m, e_4
+    v_ref: float = 0.25  # m/s, e_5
+
+    def __post_init__(self):
+        _set(self, "weights", _tuple_of("weights", self.weights, 5))
+        for i, w in enumerate(self.weights):
+            _positive(f"weights[{i}]", w, strict=False, upper=1e12)
+        _positive("lam", self.lam, strict=False, upper=1e6)
+        _finite("x_ref", self.x_ref)
+        _finite("v_ref", self.v_ref)
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """OCP (eq. 19) and solver settings.
+
+    ``tol`` is the KKT tolerance on the objective multiplied by ``obj_scale``
+    (SPEC "Convergence").  ``max_iter`` bounds the interior-point iterations.
+    """
+
+    horizon: int = 20
+    dt: float = 0.01  # s
+    tol: float = 1e-9
+    obj_scale: float = 1e4
+    max_iter: int = 60
+    max_ls: int = 12  # backtracking steps per iteration
+    mu_init: float = 1e-4  # initial barrier parameter (scaled problem)
+
+    def __post_init__(self):
+        _int_in("horizon", self.horizon, 1, 10000)
+        _positive("dt", self.dt, upper=10.0)
+        _positive("tol", self.tol, upper=1.0)
+        _positive("obj_scale", self.obj_scale, upper=1e12)
+        _int_in("max_iter", self.max_iter, 1, 100000)
+        _int_in("max_ls", self.max_ls, 1, 60)
+        _positive("mu_init", self.mu_init, upper=1e3)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Rolling buffer and local surface model (eq. 6, SPEC "Estimator")."""
+
+    model: str = "rbfn"
+    buffer_len: int = 100
+    n_rbf: int = 5
+    mu_quad: float = 1e-5
+    mu_rbf: float = 0.1
+    max_iter: int = 10
+    eps_init: float = 10.0  # 1/m
+    eps_min: float = 1.0  # 1/m, box bound on the RBF shape parameters
+    eps_max: float = 50.0  # 1/m
+    centre_margin: float = 0.15  # m, centres stay within the buffer's xy box grown by this
+
+    def __post_init__(self):
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"model must be one of {MODEL_KINDS}, got {self.model!r}")
+        _int_in("buffer_len", self.buffer_len, 1, 100000)
+        _int_in("n_rbf", self.n_rbf, 1, 100)
+        _positive("mu_quad", self.mu_quad, strict=False, upper=1e6)
+        _positive("mu_rbf", self.mu_rbf, strict=False, upper=1e6)
+        _int_in("max_iter", self.max_iter, 1, 1000)
+        _positive("eps_init", self.eps_init, upper=1e4)
+        _positive("eps_min", self.eps_min, upper=1e4)
+        _positive("eps_max", self.eps_max, upper=1e4)
+        if not self.eps_min <= self.eps_init <= self.eps_max:
+            raise ValueError(
+                f"eps_init must be in [eps_min, eps_max] = [{self.eps_min}, {self.eps_max}], got {self.eps_init}")
+        _positive("centre_margin", self.centre_margin, strict=False, upper=10.0)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Closed loop (SPEC "Closed loop")."""
+
+    duration: float = 6.0  # s
+    dt: float = 0.01  # s
+    start_xy: Tuple[float, ...] = (0.7, -0.75)  # m, surface frame
+
+    def __post_init__(self):
+        _positive("duration", self.duration, upper=3600.0)
+        _positive("dt", self.dt, upper=10.0)
+        _set(self, "start_xy", _tuple_of("start_xy", self.start_xy, 2))
+        n = self.duration / self.dt
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(f"duration must be a positive multiple of dt={self.dt}, got {self.duration}")
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything one closed-loop run needs (one per experiment)."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    surface: SurfaceConfig = field(default_factory=SurfaceConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self):
+        for name, typ in (("robot", RobotConfig), ("tool", ToolConfig), ("surface", SurfaceConfig),
+                          ("task", TaskConfig), ("mpc", MPCConfig), ("estimator", EstimatorConfig),
+                          ("sim", SimConfig)):
+            if not isinstance(getattr(self, name), typ):
+                raise ValueError(f"{name} must be a {typ.__name__}, got {type(getattr(self, name)).__name__}")
+        if abs(self.mpc.dt - self.sim.dt) > 1e-15:
+            raise ValueError(f"mpc.dt ({self.mpc.dt}) must equal sim.dt ({self.sim.dt})")
+
+    def replace(self, **kw) -> "ExperimentConfig":
+        return dataclasses.replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """The 270-run sweep (SPEC "The sweep")."""
+
+    seeds: Tuple[int, ...] = tuple(range(10))
+    models: Tuple[str, ...] = MODEL_KINDS
+    horizons: Tuple[int, ...] = HORIZONS
+
+    def __post_init__(self):
+        seeds = tuple(self.seeds)
+        for i, s in enumerate(seeds):
+            _int_in(f"seeds[{i}]", s, 0, 2**63 - 1)
+        if not seeds:
+            raise ValueError("seeds must not be empty")
+        _set(self, "seeds", seeds)
+        models = tuple(self.models)
+        if not models:
+            raise ValueError("models must not be empty")
+        for m in models:
+            if m not in MODEL_KINDS:
+                raise ValueError(f"models must be drawn from {MODEL_KINDS}, got {m!r}")
+        _set(self, "models", models)
+        horizons = tuple(self.horizons)
+        if not horizons:
+            raise ValueError("horizons must not be empty")
+        for i, n in enumerate(horizons):
+            _int_in(f"horizons[{i}]", n, 1, 10000)
+        _set(self, "horizons", horizons)
+
+
+def default_config() -> ExperimentConfig:
+    """The reference scenario of SPEC.md."""
+    return ExperimentConfig()
+
+
+def default_sweep() -> SweepConfig:
+    """The 270-run sweep of SPEC.md (seeds 0..9 x 3 models x 9 horizons)."""
+    return SweepConfig()

@@ -1,0 +1,138 @@
+"""UR10 kinematics from the standard DH table of SPEC "Robot".
+
+All functions are pure, unbatched and differentiable; batch with ``jax.vmap``.
+Robot and tool configurations are static (hashable dataclasses); only ``q``,
+``qd`` and target poses are traced.  Poses are 4x4 homogeneous matrices in
+the world (= UR10 base) frame.
+
+Frames: ``ee`` is the DH flange frame, ``task`` = ee translated by
+``tool.task_offset`` along the flange z axis (same orientation), the laser
+beams start at ``(beam_x[i], beam_y, beam_z)`` in task coordinates and point
+along task +z.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxsf.config import RobotConfig, ToolConfig
+
+
+def dh_transform(theta, d, a, alpha):
+    """Standard DH link transform Rz(theta) Tz(d) Tx(a) Rx(alpha)."""
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    zero, one = jnp.zeros_like(ct), jnp.ones_like(ct)
+    return jnp.stack([
+        jnp.stack([ct, -st * ca, st * sa, a * ct]),
+        jnp.stack([st, ct * ca, -ct * sa, a * st]),
+        jnp.stack([zero, sa * one, ca * one, d * one]),
+        jnp.stack([zero, zero, zero, one]),
+    ])
+
+
+def link_poses(q, robot: RobotConfig = RobotConfig()):
+    """World poses of the six DH frames, (6, 4, 4); the last is the flange (ee)."""
+    T = jnp.eye(4, dtype=q.dtype)
+    out = []
+    for i in range(6):
+        T = T @ dh_transform(q[i], robot.d[i], robot.a[i], robot.alpha[i])
+        out.append(T)
+    return jnp.stack(out)
+
+
+def ee_pose(q, robot: RobotConfig = RobotConfig()):
+    """World pose (4, 4) of the UR10 flange frame."""
+    return link_poses(q, robot)[-1]
+
+
+def task_offset_transform(tool: ToolConfig = ToolConfig()):
+    return jnp.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, tool.task_offset], [0, 0, 0, 1.0]])
+
+
+def task_pose(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """World pose (4, 4) of the task frame: ee translated along its z axis."""
+    return ee_pose(q, robot) @ task_offset_transform(tool)
+
+
+def beam_origins_task(tool: ToolConfig = ToolConfig()):
+    """Beam origins in task coordinates, (n_beams, 3)."""
+    xs = jnp.asarray(tool.beam_x)
+    return jnp.stack([xs, jnp.full_like(xs, tool.beam_y), jnp.full_like(xs, tool.beam_z)], axis=-1)
+
+
+def laser_pose(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """World pose (4, 4) of the laser frame: origin at the centre of the beam
+    line (0, beam_y, beam_z) in task coordinates, axes those of the task frame."""
+    off = jnp.eye(4).at[1, 3].set(tool.beam_y).at[2, 3].set(tool.beam_z)
+    return task_pose(q, robot, tool) @ off
+
+
+def laser_beams(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """World beam origins (n_beams, 3) and the common unit direction (3,) (task +z)."""
+    T = task_pose(q, robot, tool)
+    o = beam_origins_task(tool) @ T[:3, :3].T + T[:3, 3]
+    return o, T[:3, 2]
+
+
+def task_position(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    return task_pose(q, robot, tool)[:3, 3]
+
+
+def task_velocity(q, qd, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """Linear velocity (3,) of the task-frame origin in the world, J_p(q) qd [m/s]."""
+    return jax.jvp(lambda qq: task_position(qq, robot, tool), (q,), (qd,))[1]
+
+
+def pose_jacobian(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """Geometric Jacobian (6, 6) of the task frame in the world:
+    rows 0-2 linear velocity of the origin, rows 3-5 angular velocity, so that
+    (v, omega) = J(q) qd.  Computed by forward-mode AD of the pose: the angular
+    part is vee(dR/dq_i R^T)."""
+    T = task_pose(q, robot, tool)
+    dT = jax.jacfwd(lambda qq: task_pose(qq, robot, tool))(q)  # (4, 4, 6)
+    Jv = dT[:3, 3, :]
+    W = jnp.einsum("ijk,lj->ilk", dT[:3, :3, :], T[:3, :3])  # dR R^T per joint, (3, 3, 6)
+    Jw = jnp.stack([W[2, 1], W[0, 2], W[1, 0]])
+    return jnp.concatenate([Jv, Jw], axis=0)
+
+
+def rotation_error(R, R_target):
+    """Orientation error vector (3,) with R_target = R exp([e]x) to first order:
+    vee of the skew part of R^T R_target, expressed in the world frame."""
+    E = R.T @ R_target
+    v = 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    return R @ v
+
+
+class IKResult(NamedTuple):
+    q: jnp.ndarray  # (6,)
+    residual: jnp.ndarray  # () max-norm of the pose error
+    iterations: jnp.ndarray
+
+
+def inverse_kinematics(T_target, q_seed, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig(),
+                       iters: int = 60, damping: float = 1e-10) -> IKResult:
+    """Task-frame inverse kinematics by damped Gauss-Newton from ``q_seed``.
+
+    Fixed iteration count (``lax.fori_loop``), so it jits and vmaps; the
+    result stays on the seed's branch.  Returns the joint angles and the
+    max-norm pose residual (position [m] and rotation-error components).
+    """
+
+    def err(q):
+        T = task_pose(q, robot, tool)
+        return jnp.concatenate([T_target[:3, 3] - T[:3, 3], rotation_error(T[:3, :3], T_target[:3, :3])])
+
+    def body(_, q):
+        e = err(q)
+        J = pose_jacobian(q, robot, tool)
+        dq = jnp.linalg.solve(J.T @ J + damping * jnp.eye(6), J.T @ e)
+        # Limit the step so a far seed does not jump branches.
+        scale = jnp.minimum(1.0, 0.5 / (jnp.max(jnp.abs(dq)) + 1e-300))
+        return q + scale * dq
+
+    q = jax.lax.fori_loop(0, iters, body, jnp.asarray(q_seed, dtype=jnp.float64))
+    return IKResult(q, jnp.max(jnp.abs(err(q))), jnp.asarray(iters))

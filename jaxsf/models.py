@@ -1,0 +1,75 @@
+"""Surface models behind one interface (paper eqs. 2-4 and the ground truth).
+
+A model is a *static* kind string plus a parameter pytree of arrays:
+
+* ``"quadratic"`` (eq. 2): :class:`QuadraticParams`,
+  s(x, y) = t0 + t1 x + t2 y + t3 x^2 + t4 x y + t5 y^2.
+* ``"rbfn"`` (eqs. 3-4): :class:`RBFNParams`,
+  s(x, y) = sum_i a_i exp(-eps_i^2 ((x - cx_i)^2 + (y - cy_i)^2)).
+* ``"ground_truth"``: :class:`jaxsf.surfaces.BSpline`.
+
+All coordinates are surface-frame coordinates [m].  ``height``,
+``gradient`` and ``normal`` have the same signature for every kind, so the
+MPC and the sweep switch model by a static choice while a batch (vmap over
+the parameter pytree) mixes surfaces.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxsf.surfaces import BSpline, bspline_height
+
+
+class QuadraticParams(NamedTuple):
+    theta: jnp.ndarray  # (6,) [t0, t1, t2, t3, t4, t5]
+
+
+class RBFNParams(NamedTuple):
+    a: jnp.ndarray  # (n,) weights [m]
+    eps: jnp.ndarray  # (n,) shape parameters [1/m]
+    c: jnp.ndarray  # (n, 2) centres [m]
+
+
+def quadratic_features(x, y):
+    """Regressors of eq. 2, (6,) for scalar x, y (the model is linear in them)."""
+    return jnp.stack([jnp.ones_like(x), x, y, x * x, x * y, y * y])
+
+
+def quadratic_height(p: QuadraticParams, x, y):
+    return quadratic_features(x, y) @ p.theta
+
+
+def rbfn_height(p: RBFNParams, x, y):
+    r2 = (x - p.c[:, 0]) ** 2 + (y - p.c[:, 1]) ** 2
+    return jnp.sum(p.a * jnp.exp(-(p.eps ** 2) * r2))
+
+
+_HEIGHT = {"quadratic": quadratic_height, "rbfn": rbfn_height, "ground_truth": bspline_height}
+_PARAMS = {"quadratic": QuadraticParams, "rbfn": RBFNParams, "ground_truth": BSpline}
+
+
+def check_kind(kind: str) -> str:
+    if kind not in _HEIGHT:
+        raise ValueError(f"model kind must be one of {tuple(_HEIGHT)}, got {kind!r}")
+    return kind
+
+
+def height(kind: str, params, x, y):
+    """s(x, y) [m] for a static model ``kind`` and its parameter pytree."""
+    return _HEIGHT[check_kind(kind)](params, x, y)
+
+
+def gradient(kind: str, params, x, y):
+    """(ds/dx, ds/dy), (2,)."""
+    return jnp.stack(jax.grad(lambda xx, yy: height(kind, params, xx, yy), argnums=(0, 1))(x, y))
+
+
+def normal(kind: str, params, x, y):
+    """Unit normal pointing *into* the surface from above, n/|n| with
+    n = (ds/dx, ds/dy, -1) (eq. 14)."""
+    g = gradient(kind, params, x, y)
+    n = jnp.concatenate([g, -jnp.ones((1,), g.dtype)])
+    return n / jnp.linalg.norm(n)
