@@ -33,12 +33,20 @@ def dh_transform(theta, d, a, alpha):
     ])
 
 
+def small_matmul(a, b):
+    """a @ b for tiny matrices as a broadcast multiply-and-sum.
+
+    XLA:CPU runs batched tiny dot products (what ``vmap`` makes of 4x4
+    matmuls) far slower than the equivalent fused elementwise loop."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
 def link_poses(q, robot: RobotConfig = RobotConfig()):
     """World poses of the six DH frames, (6, 4, 4); the last is the flange (ee)."""
-    T = jnp.eye(4, dtype=q.dtype)
-    out = []
-    for i in range(6):
-        T = T @ dh_transform(q[i], robot.d[i], robot.a[i], robot.alpha[i])
+    T = dh_transform(q[0], robot.d[0], robot.a[0], robot.alpha[0])
+    out = [T]
+    for i in range(1, 6):
+        T = small_matmul(T, dh_transform(q[i], robot.d[i], robot.a[i], robot.alpha[i]))
         out.append(T)
     return jnp.stack(out)
 
@@ -54,7 +62,9 @@ def task_offset_transform(tool: ToolConfig = ToolConfig()):
 
 def task_pose(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
     """World pose (4, 4) of the task frame: ee translated along its z axis."""
-    return ee_pose(q, robot) @ task_offset_transform(tool)
+    T = ee_pose(q, robot)
+    # Translation along the flange z axis (cheaper than a 4x4 product).
+    return T.at[:3, 3].add(tool.task_offset * T[:3, 2])
 
 
 def beam_origins_task(tool: ToolConfig = ToolConfig()):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from jaxsf import kinematics, models
@@ -85,3 +86,30 @@ def start_state(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig = Ex
     T = target_pose(spline, frame, jnp.asarray(cfg.sim.start_xy))
     res = kinematics.inverse_kinematics(T, jnp.asarray(cfg.robot.q_seed), cfg.robot, cfg.tool)
     return jnp.concatenate([res.q, jnp.zeros(6)]), res.residual
+
+
+def task_errors_and_jacobian(x, kind: str, surf_params, frame: SurfaceFrame, task: TaskParams,
+                             robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """e(x) (5,) and de/dx (5, 12), equal to ``jax.jacfwd(task_errors)`` but cheaper.
+
+    e_1..e_4 depend on q only, and e_5 = r_y(q)^T J_p(q) qd - v_ref is linear in
+    qd, so one forward-mode pass with 6 tangents (over q) suffices:
+    de_5/dqd = r_y^T J_p, de_5/dq = d/dq (r_y^T J_p qd).
+    """
+    q, qd = x[:6], x[6:]
+
+    def g(qq):
+        T = kinematics.task_pose(qq, robot, tool)
+        p = frame.to_surface_point(T[:3, 3])
+        R = frame.R.T @ T[:3, :3]
+        s = models.height(kind, surf_params, p[0], p[1])
+        n = models.normal(kind, surf_params, p[0], p[1])
+        ry_w = T[:3, 1]
+        v_w = kinematics.task_velocity(qq, qd, robot, tool)
+        e = jnp.stack([s - p[2], n @ R[:, 2] - 1.0, R[0, 1], p[0] - task.x_ref, ry_w @ v_w - task.v_ref])
+        return (e, T[:3, 3]), (e, ry_w)
+
+    (Je, Jp), (e, ry_w) = jax.jacfwd(g, has_aux=True)(q)
+    de5_dqd = ry_w @ Jp
+    J = jnp.concatenate([Je, jnp.zeros((5, 6)).at[4].set(de5_dqd)], axis=1)
+    return e, J

@@ -1,0 +1,397 @@
+"""Batched interior-point SQP for the MPC's OCP (eq. 19), in pure JAX.
+
+Method (FATROP's family: one Newton/QP step per barrier iteration)
+-------------------------------------------------------------------
+The OCP has linear time-invariant dynamics and simple bounds, so we use a
+*feasible-path* primal-dual interior-point SQP:
+
+* every iterate satisfies the dynamics exactly (states are the rollout of
+  the inputs) and lies strictly inside all box bounds;
+* each iteration solves the barrier QP subproblem
+      min  1/2 d^T (H_GN + Sigma) d + grad phi_mu^T d   s.t. linearised dynamics,
+  with H_GN the Gauss-Newton Hessian 2 c J^T W J of the least-squares cost
+  (c = obj_scale * dt) and Sigma = z_L/s_L + z_U/s_U the primal-dual barrier
+  Hessian, by a Riccati recursion over the stages (O(N) with 12 states and 6
+  inputs per stage, instead of O(N^3) dense);
+* globalisation: because the iterates are dynamically feasible, the log-
+  barrier function phi_mu itself is an exact merit function; the step is cut
+  by the fraction-to-boundary rule and then by Armijo backtracking on
+  phi_mu.  The GN direction is a descent direction of phi_mu (positive
+  definite reduced Hessian), so the line search is well defined;
+* the barrier parameter follows IPOPT's monotone (Fiacco-McCormick) rule
+  mu <- max(tol/10, min(kappa_mu mu, mu^theta_mu)) once the barrier
+  subproblem is solved to kappa_eps mu;
+* termination: IPOPT's scaled KKT error E_0 (stationarity with the costates
+  as dynamics multipliers, complementarity) below ``tol`` on the objective
+  scaled by ``obj_scale`` (SPEC "Convergence").  The primal infeasibility is
+  zero by construction.
+
+A solve returns ``(solution, status, stats)``; everything has fixed shape,
+every loop is bounded, and under ``vmap`` one failing problem neither raises
+nor changes the others.  ``safe_input`` turns any solution, failed or not,
+into an input that respects |u| <= u_max and keeps |qd| <= qd_max.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxsf import ocp as ocp_mod
+from jaxsf.config import MPCConfig
+from jaxsf.ocp import NU, NX, OCPData, OCPStatic
+
+# Status codes (per problem).
+CONVERGED = 0
+MAX_ITER = 1
+NONFINITE = 2
+INFEASIBLE_START = 3
+STATUS_NAMES = {CONVERGED: "converged", MAX_ITER: "max_iter", NONFINITE: "nonfinite",
+                INFEASIBLE_START: "infeasible_start"}
+
+# IPOPT's constants (Wachter & Biegler 2006).
+_KAPPA_EPS = 10.0
+_KAPPA_MU = 0.2
+_THETA_MU = 1.5
+_S_MAX = 100.0
+_KAPPA_SIGMA = 1e10
+_ARMIJO = 1e-4
+_BOUND_PUSH = 1e-3  # relative push of the warm start into the interior
+
+
+class Solution(NamedTuple):
+    """Primal-dual solution, fixed shape for a static horizon N.
+
+    U (N, 6) inputs u_0..u_{N-1}; X (N, 12) states x_1..x_N;
+    zl_u, zu_u (N, 6) and zl_x, zu_x (N, 12) bound multipliers (>= 0);
+    mu () the barrier parameter reached.
+    """
+
+    U: jnp.ndarray
+    X: jnp.ndarray
+    zl_u: jnp.ndarray
+    zu_u: jnp.ndarray
+    zl_x: jnp.ndarray
+    zu_x: jnp.ndarray
+    mu: jnp.ndarray
+
+
+class Stats(NamedTuple):
+    iterations: jnp.ndarray  # () int
+    kkt: jnp.ndarray  # () IPOPT-scaled E_0 of the scaled problem
+    stationarity: jnp.ndarray  # () unscaled-by-s_d inf-norm of the reduced gradient (scaled problem)
+    complementarity: jnp.ndarray  # () max |z s|
+    objective: jnp.ndarray  # () unscaled objective
+    backtracks: jnp.ndarray  # () total Armijo halvings
+
+
+class _IPState(NamedTuple):
+    sol: Solution
+    E: jnp.ndarray  # (N, 5) task errors at X
+    J: jnp.ndarray  # (N, 5, 12) their Jacobians
+    kkt: jnp.ndarray
+    stat: jnp.ndarray
+    comp: jnp.ndarray
+    it: jnp.ndarray
+    backtracks: jnp.ndarray
+    done: jnp.ndarray
+
+
+# --------------------------------------------------------------------------
+# Warm start and feasibility
+# --------------------------------------------------------------------------
+
+def interior_rollout(st: OCPStatic, x0, U, push: float = _BOUND_PUSH):
+    """Clip inputs so that the rollout from x0 lies strictly inside the bounds.
+
+    Inputs are clipped to (1 - push) u_max and, stage by stage, to keep
+    |qd_{k+1}| <= (1 - push) qd_max.  Returns (U (N, 6), X (N, 12), ok) where
+    ``ok`` says whether the result is strictly interior (it is not when x0
+    itself is too far outside the limits, e.g. |qd_0| > qd_max + dt u_max).
+    """
+    r = st.robot
+    dt = st.dt
+    umax = (1.0 - push) * r.u_max
+    vmax = (1.0 - push) * r.qd_max
+
+    def step(x, u):
+        q, qd = x[:NU], x[NU:]
+        lo = jnp.maximum(-umax, (-vmax - qd) / dt)
+        hi = jnp.minimum(umax, (vmax - qd) / dt)
+        u = jnp.clip(u, lo, jnp.maximum(lo, hi))
+        xn = jnp.concatenate([q + dt * qd + 0.5 * dt * dt * u, qd + dt * u])
+        return xn, u
+
+    _, U = jax.lax.scan(step, x0, U)
+    X = ocp_mod.rollout(x0, U, dt)
+    x_lo, x_hi, u_lo, u_hi = ocp_mod.bounds(r)
+    ok = (jnp.all(X > x_lo) & jnp.all(X < x_hi) & jnp.all(U > u_lo) & jnp.all(U < u_hi)
+          & jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(U)))
+    return U, X, ok
+
+
+def shift(sol: Solution) -> Solution:
+    """Shift a solution one stage ahead (drop stage 0, repeat the last)."""
+    def sh(a):
+        return jnp.concatenate([a[1:], a[-1:]], axis=0)
+    return Solution(sh(sol.U), sh(sol.X), sh(sol.zl_u), sh(sol.zu_u), sh(sol.zl_x), sh(sol.zu_x), sol.mu)
+
+
+def cold_solution(horizon: int) -> Solution:
+    """Zero inputs and unit... zero multipliers (filled on the central path at solve time)."""
+    z = lambda n: jnp.zeros((horizon, n))  # noqa: E731
+    return Solution(z(NU), z(NX), z(NU), z(NU), z(NX), z(NX), jnp.asarray(0.0))
+
+
+# --------------------------------------------------------------------------
+# Riccati recursion for the barrier QP
+# --------------------------------------------------------------------------
+
+def riccati_solve(A, B, Q, q, R, r):
+    """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
+                + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
+    s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0.
+
+    Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6) diagonal, r (N, 6) for
+    u_0..u_{N-1}.  Returns dU (N, 6), dX (N, 12).
+    """
+    N = R.shape[0]
+    Qprev = jnp.concatenate([jnp.zeros((1, NX, NX)), Q[:-1]], axis=0)  # Q_{k} paired with u_k
+    qprev = jnp.concatenate([jnp.zeros((1, NX)), q[:-1]], axis=0)
+
+    def back(carry, xs):
+        P, p = carry
+        Rk, rk, Qk, qk = xs
+        BtP = B.T @ P
+        H = BtP @ B + jnp.diag(Rk)
+        G = BtP @ A
+        g = rk + B.T @ p
+        L = jnp.linalg.cholesky(H)
+        sol = jax.scipy.linalg.cho_solve((L, True), jnp.concatenate([G, g[:, None]], axis=1))
+        K, kff = -sol[:, :NX], -sol[:, NX]
+        P_new = Qk + A.T @ P @ A + G.T @ K
+        P_new = 0.5 * (P_new + P_new.T)
+        p_new = qk + A.T @ p + G.T @ kff
+        return (P_new, p_new), (K, kff)
+
+    _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True)
+
+    def fwd(dx, xs):
+        Kk, kk = xs
+        du = Kk @ dx + kk
+        dxn = A @ dx + B @ du
+        return dxn, (du, dxn)
+
+    _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff))
+    del N
+    return dU, dX
+
+
+# --------------------------------------------------------------------------
+# KKT quantities
+# --------------------------------------------------------------------------
+
+def _slacks(sol: Solution, x_lo, x_hi, u_lo, u_hi):
+    return sol.U - u_lo, u_hi - sol.U, sol.X - x_lo, x_hi - sol.X
+
+
+def _cost_gradients(st: OCPStatic, data: OCPData, c, U, E, J):
+    """Gradient of the scaled cost w.r.t. u_k (N, 6) and x_{k+1} (N, 12)."""
+    w = data.task.weights
+    gu = 2.0 * c * data.task.lam * U
+    gx = 2.0 * c * jnp.einsum("nij,ni->nj", J, w * E)
+    return gu, gx
+
+
+def _reduced_gradient(dt, gu, gx):
+    """Reduced gradient dF/du_k (N, 6) of a function of (U, X(U)) by the
+    costate (adjoint) recursion lam_k = gx_k + A^T lam_{k+1}, written with
+    reverse cumulative sums (A^T = [[I, 0], [dt I, I]]).  Returns (grad, costates)."""
+    gq, gqd = gx[:, :NU], gx[:, NU:]
+    rc = lambda a: jnp.flip(jnp.cumsum(jnp.flip(a, 0), 0), 0)  # noqa: E731  sum_{j>=k}
+    lq = rc(gq)  # lam^q_k for states x_1..x_N (index k-1)
+    lq_next = jnp.concatenate([lq[1:], jnp.zeros((1, NU))], 0)  # lam^q_{k+1}
+    lqd = rc(gqd + dt * lq_next)
+    red = gu + 0.5 * dt * dt * lq + dt * lqd
+    return red, jnp.concatenate([lq, lqd], axis=1)
+
+
+def _kkt(st: OCPStatic, data: OCPData, c, sol: Solution, E, J, mu, bnds):
+    """IPOPT-scaled KKT error E_mu: (error, stationarity, complementarity)."""
+    sl_u, su_u, sl_x, su_x = _slacks(sol, *bnds)
+    gu, gx = _cost_gradients(st, data, c, sol.U, E, J)
+    gu = gu - sol.zl_u + sol.zu_u
+    gx = gx - sol.zl_x + sol.zu_x
+    red, lam = _reduced_gradient(st.dt, gu, gx)
+    stat = jnp.max(jnp.abs(red))
+    zsum = (jnp.sum(sol.zl_u) + jnp.sum(sol.zu_u) + jnp.sum(sol.zl_x) + jnp.sum(sol.zu_x))
+    n_z = 2.0 * (sol.U.size + sol.X.size)
+    n_all = sol.U.size + sol.X.size + lam.size
+    s_d = jnp.maximum(_S_MAX, (jnp.sum(jnp.abs(lam)) + zsum) / n_all) / _S_MAX
+    s_c = jnp.maximum(_S_MAX, zsum / n_z) / _S_MAX
+    comp = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(sol.zl_u * sl_u - mu)), jnp.max(jnp.abs(sol.zu_u * su_u - mu))),
+                       jnp.maximum(jnp.max(jnp.abs(sol.zl_x * sl_x - mu)), jnp.max(jnp.abs(sol.zu_x * su_x - mu))))
+    return jnp.maximum(stat / s_d, comp / s_c), stat, comp
+
+
+def _merit(st, data, c, U, X, E, mu, bnds):
+    """Scaled log-barrier objective phi_mu (dynamics hold exactly)."""
+    sl_u, su_u, sl_x, su_x = _slacks(Solution(U, X, U, U, X, X, mu), *bnds)
+    F = c * (jnp.sum(data.task.weights * E * E) + data.task.lam * jnp.sum(U * U))
+    bar = (jnp.sum(jnp.log(sl_u)) + jnp.sum(jnp.log(su_u)) + jnp.sum(jnp.log(sl_x)) + jnp.sum(jnp.log(su_x)))
+    return F - mu * bar
+
+
+def _ftb(s, ds, tau):
+    """Largest alpha in (0, 1] with s + alpha ds >= (1 - tau) s (fraction to boundary)."""
+    ratio = jnp.where(ds < 0.0, -tau * s / jnp.where(ds < 0.0, ds, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio))
+
+
+# --------------------------------------------------------------------------
+# The solver
+# --------------------------------------------------------------------------
+
+def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
+    """Solve one OCP from a warm start.  Pure, unbatched; jit/vmap it.
+
+    Args:
+      st: static structure (model kind, horizon N, dt, robot, tool).
+      cfg: solver settings (tol on the cost scaled by obj_scale, max_iter, ...).
+      data: :class:`OCPData` (x0, surface parameters, frame, task parameters).
+      warm: a :class:`Solution` of horizon N (e.g. ``shift(previous)``; use
+        :func:`cold_solution` for none).  Its inputs are clipped into the
+        interior; its multipliers are kept where positive.
+    Returns:
+      (solution, status, stats): :class:`Solution`, int status code
+      (CONVERGED, MAX_ITER, NONFINITE, INFEASIBLE_START), :class:`Stats`.
+    """
+    A, B = ocp_mod.dynamics_matrices(st.dt)
+    bnds = ocp_mod.bounds(st.robot)
+    c = cfg.obj_scale * st.dt
+    tol = cfg.tol
+    U0 = jnp.where(jnp.isfinite(warm.U), warm.U, 0.0)
+    U0, X0, ok = interior_rollout(st, data.x0, U0)
+    mu0 = jnp.asarray(cfg.mu_init)
+    sl_u, su_u, sl_x, su_x = _slacks(Solution(U0, X0, U0, U0, X0, X0, mu0), *bnds)
+
+    def zinit(zw, s):
+        # Warm-started multipliers, but never below the central-path value mu0/s.
+        zw = jnp.where(jnp.isfinite(zw), zw, 0.0)
+        return jnp.maximum(zw, mu0 / s)
+
+    sol0 = Solution(U0, X0, zinit(warm.zl_u, sl_u), zinit(warm.zu_u, su_u),
+                    zinit(warm.zl_x, sl_x), zinit(warm.zu_x, su_x), mu0)
+    E0, J0 = ocp_mod.stage_errors_and_jacobians(st, data, X0)
+    kkt0, stat0, comp0 = _kkt(st, data, c, sol0._replace(mu=0.0), E0, J0, 0.0, bnds)
+    finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0))
+    state0 = _IPState(sol0, E0, J0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
+                      (kkt0 <= tol) | ~ok | ~finite0)
+
+    def cond(s: _IPState):
+        return (~s.done) & (s.it < cfg.max_iter)
+
+    def body(s: _IPState):
+        sol, E, J = s.sol, s.E, s.J
+        mu = sol.mu
+        sl_u, su_u, sl_x, su_x = _slacks(sol, *bnds)
+        w = data.task.weights
+        # Barrier QP data (primal-dual Hessian, barrier gradient).
+        gu, gx = _cost_gradients(st, data, c, sol.U, E, J)
+        sig_u = sol.zl_u / sl_u + sol.zu_u / su_u
+        sig_x = sol.zl_x / sl_x + sol.zu_x / su_x
+        r = gu - mu / sl_u + mu / su_u
+        q = gx - mu / sl_x + mu / su_x
+        R = 2.0 * c * data.task.lam + sig_u
+        Q = 2.0 * c * jnp.einsum("nki,k,nkj->nij", J, w, J) + jax.vmap(jnp.diag)(sig_x)
+        dU, dX = riccati_solve(A, B, Q, q, R, r)
+        # Fraction to boundary (primal and dual separately).
+        tau = jnp.maximum(0.99, 1.0 - mu)
+        a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dU, tau), _ftb(su_u, -dU, tau)),
+                          jnp.minimum(_ftb(sl_x, dX, tau), _ftb(su_x, -dX, tau)))
+        dzl_u = mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU
+        dzu_u = mu / su_u - sol.zu_u + sol.zu_u / su_u * dU
+        dzl_x = mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX
+        dzu_x = mu / su_x - sol.zu_x + sol.zu_x / su_x * dX
+        a_d = jnp.minimum(jnp.minimum(_ftb(sol.zl_u, dzl_u, tau), _ftb(sol.zu_u, dzu_u, tau)),
+                          jnp.minimum(_ftb(sol.zl_x, dzl_x, tau), _ftb(sol.zu_x, dzu_x, tau)))
+        # Armijo backtracking on the barrier merit function.
+        phi0 = _merit(st, data, c, sol.U, sol.X, E, mu, bnds)
+        dphi = jnp.sum(r * dU) + jnp.sum(q * dX)
+
+        def ls_cond(ls):
+            a, k, phi = ls
+            return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi)
+
+        def ls_trial(a):
+            Ut, Xt = sol.U + a * dU, sol.X + a * dX
+            return _merit(st, data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
+
+        def ls_body(ls):
+            a, k, _ = ls
+            a = 0.5 * a
+            return a, k + 1, ls_trial(a)
+
+        alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
+        U = sol.U + alpha * dU
+        X = sol.X + alpha * dX
+        sl_u, su_u, sl_x, su_x = _slacks(Solution(U, X, U, U, X, X, mu), *bnds)
+
+        def zsafe(z, dz, s):
+            z = z + a_d * dz
+            return jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s)
+
+        new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
+                       zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
+        En, Jn = ocp_mod.stage_errors_and_jacobians(st, data, X)
+        # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
+        for _ in range(2):
+            e_mu, _, _ = _kkt(st, data, c, new, En, Jn, new.mu, bnds)
+            mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
+            new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
+        kkt, stat, comp = _kkt(st, data, c, new, En, Jn, 0.0, bnds)
+        finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
+                  & jnp.isfinite(kkt))
+        return _IPState(new, En, Jn, kkt, stat, comp, s.it + 1, s.backtracks + nbt, (kkt <= tol) | ~finite)
+
+    s = jax.lax.while_loop(cond, body, state0)
+    finite = (jnp.all(jnp.isfinite(s.sol.U)) & jnp.all(jnp.isfinite(s.E)) & jnp.isfinite(s.kkt))
+    status = jnp.where(~ok, INFEASIBLE_START,
+                       jnp.where(~finite, NONFINITE, jnp.where(s.kkt <= tol, CONVERGED, MAX_ITER)))
+    obj = st.dt * (jnp.sum(data.task.weights * s.E * s.E) + data.task.lam * jnp.sum(s.sol.U ** 2))
+    stats = Stats(s.it, s.kkt, s.stat, s.comp, obj, s.backtracks)
+    return s.sol, status, stats
+
+
+def safe_input(st: OCPStatic, x0, sol: Solution, status, fallback_u):
+    """The input applied to the plant, always within its limits.
+
+    Uses u_0 of the solution when the status is CONVERGED or MAX_ITER (every
+    interior-point iterate is feasible), otherwise ``fallback_u`` (e.g. the
+    shifted previous plan), and if that is non-finite a braking input
+    u = -qd/dt.  The result is clipped to |u| <= u_max and to keep
+    |qd + dt u| <= qd_max and q + dt qd + dt^2/2 u within [q_min, q_max]
+    (where the last two conflict, velocity wins).
+    Returns (u (6,), used_fallback bool).
+    """
+    r = st.robot
+    dt = st.dt
+    q, qd = x0[:NU], x0[NU:]
+    use_sol = ((status == CONVERGED) | (status == MAX_ITER)) & jnp.all(jnp.isfinite(sol.U[0]))
+    fb_ok = jnp.all(jnp.isfinite(fallback_u))
+    brake = -qd / dt
+    u = jnp.where(use_sol, sol.U[0], jnp.where(fb_ok, fallback_u, brake))
+    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    lo = jnp.maximum(-r.u_max, (-r.qd_max - qd) / dt)
+    hi = jnp.minimum(r.u_max, (r.qd_max - qd) / dt)
+    lo_q = (r.q_min - q - dt * qd) / (0.5 * dt * dt)
+    hi_q = (r.q_max - q - dt * qd) / (0.5 * dt * dt)
+    lo2, hi2 = jnp.maximum(lo, lo_q), jnp.minimum(hi, hi_q)
+    lo, hi = jnp.where(lo2 <= hi2, lo2, lo), jnp.where(lo2 <= hi2, hi2, hi)
+    hi = jnp.maximum(lo, hi)
+    # If even the velocity set is empty (|qd| > qd_max + dt u_max), brake as hard as allowed.
+    u = jnp.clip(u, lo, hi)
+    u = jnp.clip(u, -r.u_max, r.u_max)
+    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    return u, ~use_sol
