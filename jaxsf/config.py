@@ -18,7 +18,12 @@ HORIZONS = (1, 2, 5, 10, 15, 20, 30, 40, 50)
 
 
 def _finite(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    try:
+        ok = ok and math.isfinite(value)
+    except OverflowError:  # an int beyond the float range
+        ok = False
+    if not ok:
         raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 
@@ -33,7 +38,7 @@ def _positive(name: str, value: float, *, strict: bool = True, upper: float = ma
 def _tuple_of(name: str, values, n: int | None = None) -> Tuple[float, ...]:
     try:
         values = tuple(float(v) for v in values)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueError(f"{name} must be a sequence of numbers, got {values!r}") from exc
     if n is not None and len(values) != n:
         raise ValueError(f"{name} must have length {n}, got {len(values)}")
@@ -45,6 +50,13 @@ def _tuple_of(name: str, values, n: int | None = None) -> Tuple[float, ...]:
 def _int_in(name: str, value, lo: int, hi: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
         raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def _seq(name: str, values) -> tuple:
+    try:
+        return tuple(values)
+    except TypeError as exc:
+        raise ValueError(f"{name} must be a sequence, got {values!r}") from exc
 
 
 def _set(obj, name, value):
@@ -179,7 +191,8 @@ class MPCConfig:
     obj_scale: float = 1e4
     max_iter: int = 60
     max_ls: int = 12  # backtracking steps per iteration
-    mu_init: float = 1e-4  # initial barrier parameter (scaled problem)
+    mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
+    mu_cold: float = 1e-1  # initial barrier parameter of a cold start
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
@@ -189,6 +202,7 @@ class MPCConfig:
         _int_in("max_iter", self.max_iter, 1, 100000)
         _int_in("max_ls", self.max_ls, 1, 60)
         _positive("mu_init", self.mu_init, upper=1e3)
+        _positive("mu_cold", self.mu_cold, upper=1e3)
 
 
 @dataclass(frozen=True)
@@ -205,6 +219,10 @@ class EstimatorConfig:
     eps_min: float = 1.0  # 1/m, box bound on the RBF shape parameters
     eps_max: float = 50.0  # 1/m
     centre_margin: float = 0.15  # m, centres stay within the buffer's xy box grown by this
+    # RBFN: also run the LM from the SPEC initial estimate placed on the newest
+    # scan and keep the lower cost (escapes local minima the warm start gets
+    # trapped in as the buffer moves); see jaxsf.estimation.
+    rbfn_restart: bool = True
 
     def __post_init__(self):
         if self.model not in MODEL_KINDS:
@@ -221,6 +239,8 @@ class EstimatorConfig:
             raise ValueError(
                 f"eps_init must be in [eps_min, eps_max] = [{self.eps_min}, {self.eps_max}], got {self.eps_init}")
         _positive("centre_margin", self.centre_margin, strict=False, upper=10.0)
+        if not isinstance(self.rbfn_restart, bool):
+            raise ValueError(f"rbfn_restart must be a bool, got {self.rbfn_restart!r}")
 
 
 @dataclass(frozen=True)
@@ -236,7 +256,7 @@ class SimConfig:
         _positive("dt", self.dt, upper=10.0)
         _set(self, "start_xy", _tuple_of("start_xy", self.start_xy, 2))
         n = self.duration / self.dt
-        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+        if not math.isfinite(n) or abs(n - round(n)) > 1e-6 or round(n) < 1:
             raise ValueError(f"duration must be a positive multiple of dt={self.dt}, got {self.duration}")
 
     @property
@@ -278,20 +298,20 @@ class SweepConfig:
     horizons: Tuple[int, ...] = HORIZONS
 
     def __post_init__(self):
-        seeds = tuple(self.seeds)
+        seeds = _seq("seeds", self.seeds)
         for i, s in enumerate(seeds):
             _int_in(f"seeds[{i}]", s, 0, 2**63 - 1)
         if not seeds:
             raise ValueError("seeds must not be empty")
         _set(self, "seeds", seeds)
-        models = tuple(self.models)
+        models = _seq("models", self.models)
         if not models:
             raise ValueError("models must not be empty")
         for m in models:
             if m not in MODEL_KINDS:
                 raise ValueError(f"models must be drawn from {MODEL_KINDS}, got {m!r}")
         _set(self, "models", models)
-        horizons = tuple(self.horizons)
+        horizons = _seq("horizons", self.horizons)
         if not horizons:
             raise ValueError("horizons must not be empty")
         for i, n in enumerate(horizons):

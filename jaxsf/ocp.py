@@ -29,12 +29,26 @@ class OCPData(NamedTuple):
     x0: (12,) measured state.  surf: surface-model parameter pytree (the
     estimate, or the ground-truth BSpline).  frame: surface frame.
     task: :class:`jaxsf.tasks.TaskParams` (weights, lambda, references).
+    mask: (N,) 1.0 for the stages of the actual horizon, 0.0 for padding
+      stages (a horizon n <= N is solved as an N-stage problem whose stages
+      k >= n carry no cost and no bounds; their inputs stay exactly zero, so
+      the first n stages solve the n-stage OCP).
     """
 
     x0: jnp.ndarray
     surf: object
     frame: SurfaceFrame
     task: tasks.TaskParams
+    mask: jnp.ndarray
+
+
+def make_data(x0, surf, frame: SurfaceFrame, task: tasks.TaskParams, padded_horizon: int,
+              horizon=None) -> OCPData:
+    """OCPData with a mask for ``horizon`` active stages out of ``padded_horizon``
+    (``horizon`` may be traced; None means all)."""
+    k = jnp.arange(padded_horizon)
+    mask = jnp.ones(padded_horizon) if horizon is None else (k < horizon).astype(jnp.float64)
+    return OCPData(jnp.asarray(x0), surf, frame, task, mask)
 
 
 class OCPStatic(NamedTuple):
@@ -95,4 +109,5 @@ def objective(st: OCPStatic, data: OCPData, U, X=None):
     if X is None:
         X = rollout(data.x0, U, st.dt)
     E = stage_errors(st, data, X)
-    return st.dt * (jnp.sum(data.task.weights * E * E) + data.task.lam * jnp.sum(U * U))
+    m = data.mask[:, None]
+    return st.dt * (jnp.sum(m * data.task.weights * E * E) + data.task.lam * jnp.sum(m * U * U))

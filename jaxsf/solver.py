@@ -189,18 +189,22 @@ def riccati_solve(A, B, Q, q, R, r):
 
 
 # --------------------------------------------------------------------------
-# KKT quantities
+# KKT quantities (padding stages, mask 0, carry no cost, no bounds, no duals)
 # --------------------------------------------------------------------------
 
-def _slacks(sol: Solution, x_lo, x_hi, u_lo, u_hi):
-    return sol.U - u_lo, u_hi - sol.U, sol.X - x_lo, x_hi - sol.X
+def _slacks(U, X, bnds, m):
+    """Bound slacks (s_l_u, s_u_u, s_l_x, s_u_x); 1.0 on padding stages."""
+    x_lo, x_hi, u_lo, u_hi = bnds
+    mu_, mx_ = m[:, None] > 0, m[:, None] > 0
+    one = lambda a, keep: jnp.where(keep, a, 1.0)  # noqa: E731
+    return one(U - u_lo, mu_), one(u_hi - U, mu_), one(X - x_lo, mx_), one(x_hi - X, mx_)
 
 
-def _cost_gradients(st: OCPStatic, data: OCPData, c, U, E, J):
+def _cost_gradients(data: OCPData, c, U, E, J):
     """Gradient of the scaled cost w.r.t. u_k (N, 6) and x_{k+1} (N, 12)."""
-    w = data.task.weights
-    gu = 2.0 * c * data.task.lam * U
-    gx = 2.0 * c * jnp.einsum("nij,ni->nj", J, w * E)
+    m = data.mask[:, None]
+    gu = 2.0 * c * data.task.lam * m * U
+    gx = 2.0 * c * jnp.einsum("nij,ni->nj", J, m * data.task.weights * E)
     return gu, gx
 
 
@@ -217,28 +221,41 @@ def _reduced_gradient(dt, gu, gx):
     return red, jnp.concatenate([lq, lqd], axis=1)
 
 
-def _kkt(st: OCPStatic, data: OCPData, c, sol: Solution, E, J, mu, bnds):
-    """IPOPT-scaled KKT error E_mu: (error, stationarity, complementarity)."""
-    sl_u, su_u, sl_x, su_x = _slacks(sol, *bnds)
-    gu, gx = _cost_gradients(st, data, c, sol.U, E, J)
+def _kkt(dt, data: OCPData, c, sol: Solution, E, J, mu, bnds):
+    """IPOPT-scaled KKT error E_mu: (error, stationarity, complementarity).
+
+    Stationarity is the inf-norm of the reduced gradient of the Lagrangian
+    (the costates are the dynamics multipliers, so the state rows vanish
+    exactly); primal infeasibility is zero by construction.  Scaling as
+    IPOPT: s_d = max(s_max, (|lam|_1 + |z|_1)/(m + n))/s_max, s_c likewise.
+    """
+    m = data.mask[:, None]
+    sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
+    gu, gx = _cost_gradients(data, c, sol.U, E, J)
     gu = gu - sol.zl_u + sol.zu_u
     gx = gx - sol.zl_x + sol.zu_x
-    red, lam = _reduced_gradient(st.dt, gu, gx)
-    stat = jnp.max(jnp.abs(red))
+    red, lam = _reduced_gradient(dt, gu, gx)
+    stat = jnp.max(jnp.abs(red * m))
     zsum = (jnp.sum(sol.zl_u) + jnp.sum(sol.zu_u) + jnp.sum(sol.zl_x) + jnp.sum(sol.zu_x))
-    n_z = 2.0 * (sol.U.size + sol.X.size)
-    n_all = sol.U.size + sol.X.size + lam.size
+    n_act = jnp.maximum(jnp.sum(data.mask), 1.0)
+    n_z = 2.0 * (NU + NX) * n_act
+    n_all = (NU + 2 * NX) * n_act
     s_d = jnp.maximum(_S_MAX, (jnp.sum(jnp.abs(lam)) + zsum) / n_all) / _S_MAX
     s_c = jnp.maximum(_S_MAX, zsum / n_z) / _S_MAX
-    comp = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(sol.zl_u * sl_u - mu)), jnp.max(jnp.abs(sol.zu_u * su_u - mu))),
-                       jnp.maximum(jnp.max(jnp.abs(sol.zl_x * sl_x - mu)), jnp.max(jnp.abs(sol.zu_x * su_x - mu))))
+
+    def cres(z, s, mm):
+        return jnp.max(jnp.abs(z * s - mu) * mm)
+
+    comp = jnp.maximum(jnp.maximum(cres(sol.zl_u, sl_u, m), cres(sol.zu_u, su_u, m)),
+                       jnp.maximum(cres(sol.zl_x, sl_x, m), cres(sol.zu_x, su_x, m)))
     return jnp.maximum(stat / s_d, comp / s_c), stat, comp
 
 
-def _merit(st, data, c, U, X, E, mu, bnds):
+def _merit(data, c, U, X, E, mu, bnds):
     """Scaled log-barrier objective phi_mu (dynamics hold exactly)."""
-    sl_u, su_u, sl_x, su_x = _slacks(Solution(U, X, U, U, X, X, mu), *bnds)
-    F = c * (jnp.sum(data.task.weights * E * E) + data.task.lam * jnp.sum(U * U))
+    m = data.mask[:, None]
+    sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
+    F = c * (jnp.sum(m * data.task.weights * E * E) + data.task.lam * jnp.sum(m * U * U))
     bar = (jnp.sum(jnp.log(sl_u)) + jnp.sum(jnp.log(su_u)) + jnp.sum(jnp.log(sl_x)) + jnp.sum(jnp.log(su_x)))
     return F - mu * bar
 
@@ -259,10 +276,11 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     Args:
       st: static structure (model kind, horizon N, dt, robot, tool).
       cfg: solver settings (tol on the cost scaled by obj_scale, max_iter, ...).
-      data: :class:`OCPData` (x0, surface parameters, frame, task parameters).
+      data: :class:`OCPData` (x0, surface parameters, frame, task parameters,
+        stage mask for padded horizons).
       warm: a :class:`Solution` of horizon N (e.g. ``shift(previous)``; use
         :func:`cold_solution` for none).  Its inputs are clipped into the
-        interior; its multipliers are kept where positive.
+        interior; its multipliers are kept where above the central-path value.
     Returns:
       (solution, status, stats): :class:`Solution`, int status code
       (CONVERGED, MAX_ITER, NONFINITE, INFEASIBLE_START), :class:`Stats`.
@@ -271,21 +289,30 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     bnds = ocp_mod.bounds(st.robot)
     c = cfg.obj_scale * st.dt
     tol = cfg.tol
-    U0 = jnp.where(jnp.isfinite(warm.U), warm.U, 0.0)
-    U0, X0, ok = interior_rollout(st, data.x0, U0)
-    mu0 = jnp.asarray(cfg.mu_init)
-    sl_u, su_u, sl_x, su_x = _slacks(Solution(U0, X0, U0, U0, X0, X0, mu0), *bnds)
+    m = data.mask[:, None]
+    act = m > 0
+    U0 = jnp.where(jnp.isfinite(warm.U) & act, warm.U, 0.0)
+    U0, X0, _ = interior_rollout(st, data.x0, U0)
+    U0 = jnp.where(act, U0, 0.0)
+    X0 = ocp_mod.rollout(data.x0, U0, st.dt)
+    x_lo, x_hi, u_lo, u_hi = bnds
+    ok = (jnp.all((X0 > x_lo) & (X0 < x_hi) | ~act) & jnp.all((U0 > u_lo) & (U0 < u_hi) | ~act)
+          & jnp.all(jnp.isfinite(X0)) & jnp.all(jnp.isfinite(U0)))
+    # A cold start (warm.mu == 0) may sit far from the optimum with many bounds
+    # becoming active: start it with a larger barrier parameter.
+    mu0 = jnp.where(warm.mu > 0, cfg.mu_init, cfg.mu_cold)
+    sl_u, su_u, sl_x, su_x = _slacks(U0, X0, bnds, data.mask)
 
     def zinit(zw, s):
-        # Warm-started multipliers, but never below the central-path value mu0/s.
+        # Warm-started multipliers, never below the central-path value mu0/s.
         zw = jnp.where(jnp.isfinite(zw), zw, 0.0)
-        return jnp.maximum(zw, mu0 / s)
+        return jnp.where(act, jnp.maximum(zw, mu0 / s), 0.0)
 
     sol0 = Solution(U0, X0, zinit(warm.zl_u, sl_u), zinit(warm.zu_u, su_u),
                     zinit(warm.zl_x, sl_x), zinit(warm.zu_x, su_x), mu0)
     E0, J0 = ocp_mod.stage_errors_and_jacobians(st, data, X0)
-    kkt0, stat0, comp0 = _kkt(st, data, c, sol0._replace(mu=0.0), E0, J0, 0.0, bnds)
-    finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0))
+    kkt0, stat0, comp0 = _kkt(st.dt, data, c, sol0, E0, J0, 0.0, bnds)
+    finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0)) & jnp.isfinite(kkt0)
     state0 = _IPState(sol0, E0, J0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
                       (kkt0 <= tol) | ~ok | ~finite0)
 
@@ -295,38 +322,42 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     def body(s: _IPState):
         sol, E, J = s.sol, s.E, s.J
         mu = sol.mu
-        sl_u, su_u, sl_x, su_x = _slacks(sol, *bnds)
+        sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
         w = data.task.weights
-        # Barrier QP data (primal-dual Hessian, barrier gradient).
-        gu, gx = _cost_gradients(st, data, c, sol.U, E, J)
+        # Barrier QP data (primal-dual Hessian, barrier gradient); padding
+        # stages get R = 1 and no gradient, so their steps are exactly zero.
+        gu, gx = _cost_gradients(data, c, sol.U, E, J)
         sig_u = sol.zl_u / sl_u + sol.zu_u / su_u
         sig_x = sol.zl_x / sl_x + sol.zu_x / su_x
-        r = gu - mu / sl_u + mu / su_u
-        q = gx - mu / sl_x + mu / su_x
-        R = 2.0 * c * data.task.lam + sig_u
-        Q = 2.0 * c * jnp.einsum("nki,k,nkj->nij", J, w, J) + jax.vmap(jnp.diag)(sig_x)
+        r = gu + m * (-mu / sl_u + mu / su_u)
+        q = gx + m * (-mu / sl_x + mu / su_x)
+        R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
+        Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
         dU, dX = riccati_solve(A, B, Q, q, R, r)
-        # Fraction to boundary (primal and dual separately).
+        # Fraction to boundary (primal and dual separately), active stages only.
         tau = jnp.maximum(0.99, 1.0 - mu)
-        a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dU, tau), _ftb(su_u, -dU, tau)),
-                          jnp.minimum(_ftb(sl_x, dX, tau), _ftb(su_x, -dX, tau)))
-        dzl_u = mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU
-        dzu_u = mu / su_u - sol.zu_u + sol.zu_u / su_u * dU
-        dzl_x = mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX
-        dzu_x = mu / su_x - sol.zu_x + sol.zu_x / su_x * dX
-        a_d = jnp.minimum(jnp.minimum(_ftb(sol.zl_u, dzl_u, tau), _ftb(sol.zu_u, dzu_u, tau)),
-                          jnp.minimum(_ftb(sol.zl_x, dzl_x, tau), _ftb(sol.zu_x, dzu_x, tau)))
+        dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)
+        a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dUa, tau), _ftb(su_u, -dUa, tau)),
+                          jnp.minimum(_ftb(sl_x, dXa, tau), _ftb(su_x, -dXa, tau)))
+        dzl_u = m * (mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU)
+        dzu_u = m * (mu / su_u - sol.zu_u + sol.zu_u / su_u * dU)
+        dzl_x = m * (mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX)
+        dzu_x = m * (mu / su_x - sol.zu_x + sol.zu_x / su_x * dX)
+        a_d = jnp.minimum(jnp.minimum(_ftb(jnp.where(act, sol.zl_u, 1.0), dzl_u, tau),
+                                      _ftb(jnp.where(act, sol.zu_u, 1.0), dzu_u, tau)),
+                          jnp.minimum(_ftb(jnp.where(act, sol.zl_x, 1.0), dzl_x, tau),
+                                      _ftb(jnp.where(act, sol.zu_x, 1.0), dzu_x, tau)))
         # Armijo backtracking on the barrier merit function.
-        phi0 = _merit(st, data, c, sol.U, sol.X, E, mu, bnds)
+        phi0 = _merit(data, c, sol.U, sol.X, E, mu, bnds)
         dphi = jnp.sum(r * dU) + jnp.sum(q * dX)
+
+        def ls_trial(a):
+            Ut, Xt = sol.U + a * dU, sol.X + a * dX
+            return _merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
 
         def ls_cond(ls):
             a, k, phi = ls
             return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi)
-
-        def ls_trial(a):
-            Ut, Xt = sol.U + a * dU, sol.X + a * dX
-            return _merit(st, data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
 
         def ls_body(ls):
             a, k, _ = ls
@@ -336,21 +367,21 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
         U = sol.U + alpha * dU
         X = sol.X + alpha * dX
-        sl_u, su_u, sl_x, su_x = _slacks(Solution(U, X, U, U, X, X, mu), *bnds)
+        sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
 
         def zsafe(z, dz, s):
             z = z + a_d * dz
-            return jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s)
+            return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
 
         new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
                        zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
         En, Jn = ocp_mod.stage_errors_and_jacobians(st, data, X)
         # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
         for _ in range(2):
-            e_mu, _, _ = _kkt(st, data, c, new, En, Jn, new.mu, bnds)
+            e_mu, _, _ = _kkt(st.dt, data, c, new, En, Jn, new.mu, bnds)
             mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
             new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
-        kkt, stat, comp = _kkt(st, data, c, new, En, Jn, 0.0, bnds)
+        kkt, stat, comp = _kkt(st.dt, data, c, new, En, Jn, 0.0, bnds)
         finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
                   & jnp.isfinite(kkt))
         return _IPState(new, En, Jn, kkt, stat, comp, s.it + 1, s.backtracks + nbt, (kkt <= tol) | ~finite)
@@ -359,7 +390,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     finite = (jnp.all(jnp.isfinite(s.sol.U)) & jnp.all(jnp.isfinite(s.E)) & jnp.isfinite(s.kkt))
     status = jnp.where(~ok, INFEASIBLE_START,
                        jnp.where(~finite, NONFINITE, jnp.where(s.kkt <= tol, CONVERGED, MAX_ITER)))
-    obj = st.dt * (jnp.sum(data.task.weights * s.E * s.E) + data.task.lam * jnp.sum(s.sol.U ** 2))
+    obj = st.dt * (jnp.sum(m * data.task.weights * s.E * s.E) + data.task.lam * jnp.sum(m * s.sol.U ** 2))
     stats = Stats(s.it, s.kkt, s.stat, s.comp, obj, s.backtracks)
     return s.sol, status, stats
 
