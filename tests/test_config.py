@@ -1,0 +1,125 @@
+"""Configuration: SPEC defaults and validation (issue 2)."""
+import dataclasses
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxsf  # noqa: F401  (x64)
+from jaxsf.config import (EstimatorConfig, ExperimentConfig, MPCConfig, RobotConfig, SimConfig, SurfaceConfig,
+                          SweepConfig, TaskConfig, ToolConfig, default_config, default_sweep)
+
+
+def test_defaults_equal_spec():
+    c = default_config()
+    r = c.robot
+    assert r.d == (0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922)
+    assert r.a == (0.0, -0.612, -0.5723, 0.0, 0.0, 0.0)
+    assert r.alpha == (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+    assert (r.q_min, r.q_max, r.qd_max, r.u_max) == (-2 * math.pi, 2 * math.pi, 1.0, 1.0)
+    assert r.masses == (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)
+    assert r.torque_limits == (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)
+    assert r.q_seed == (-0.66, -2.30, -1.38, -1.03, 1.57, 0.91)
+    t = c.tool
+    assert t.task_offset == 0.20
+    assert t.beam_x == pytest.approx(tuple(-0.05 + 0.025 * i for i in range(5)), abs=1e-15)
+    assert (t.beam_y, t.beam_z, t.laser_range, t.noise_sigma) == (0.05, -0.10, 0.40, 0.0)
+    assert t.n_beams == 5
+    s = c.surface
+    assert (s.h, s.x0, s.y0, s.nx, s.ny, s.amplitude) == (0.2, 0.1, -1.2, 8, 13, 0.05)
+    assert s.frame_rotation == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    assert s.frame_translation == (0.0, 0.0, 0.0)
+    k = c.task
+    assert (k.weights, k.lam, k.x_ref, k.v_ref) == ((25.0, 5.0, 5.0, 25.0, 1.0), 1e-9, 0.7, 0.25)
+    m = c.mpc
+    assert (m.horizon, m.dt, m.tol, m.obj_scale) == (20, 0.01, 1e-9, 1e4)
+    e = c.estimator
+    assert (e.buffer_len, e.n_rbf, e.mu_quad, e.mu_rbf, e.max_iter, e.eps_init) == (100, 5, 1e-5, 0.1, 10, 10.0)
+    assert e.model in ("quadratic", "rbfn", "ground_truth")
+    sim = c.sim
+    assert (sim.duration, sim.dt, sim.start_xy, sim.n_steps) == (6.0, 0.01, (0.7, -0.75), 600)
+    w = default_sweep()
+    assert w.seeds == tuple(range(10))
+    assert set(w.models) == {"quadratic", "rbfn", "ground_truth"} and len(w.models) == 3
+    assert w.horizons == (1, 2, 5, 10, 15, 20, 30, 40, 50)
+    assert len(w.seeds) * len(w.models) * len(w.horizons) == 270
+
+
+@pytest.mark.parametrize("cls, kwargs, field", [
+    (MPCConfig, dict(dt=-0.01), "dt"),
+    (SimConfig, dict(dt=-0.01), "dt"),
+    (MPCConfig, dict(dt=0.0), "dt"),
+    (RobotConfig, dict(q_min=1.0, q_max=-1.0), "q_min"),
+    (EstimatorConfig, dict(eps_min=60.0), "eps_init"),
+    (MPCConfig, dict(horizon=0), "horizon"),
+    (MPCConfig, dict(horizon=-3), "horizon"),
+    (SweepConfig, dict(horizons=(1, 0)), "horizons"),
+    (TaskConfig, dict(weights=(25.0, float("nan"), 5.0, 25.0, 1.0)), "weights"),
+    (TaskConfig, dict(lam=float("nan")), "lam"),
+    (EstimatorConfig, dict(model="cubic"), "model"),
+    (SweepConfig, dict(models=("rbfn", "spline")), "models"),
+    (RobotConfig, dict(d=(0.1, 0.2)), "d"),
+    (RobotConfig, dict(masses=(1.0,) * 7), "masses"),
+    (TaskConfig, dict(weights=(1.0, 2.0)), "weights"),
+    (SimConfig, dict(start_xy=(0.7,)), "start_xy"),
+    (SurfaceConfig, dict(frame_translation=(0.0, 0.0)), "frame_translation"),
+    (SurfaceConfig, dict(frame_rotation=(1.0, 0, 0, 0, 1.0, 0, 0, 0, -1.0)), "frame_rotation"),  # det -1
+    (SurfaceConfig, dict(frame_rotation=(2.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)), "frame_rotation"),  # not orthonormal
+    (SurfaceConfig, dict(frame_rotation=(1.0,) * 9), "frame_rotation"),
+    (RobotConfig, dict(qd_max=0.0), "qd_max"),
+    (RobotConfig, dict(u_max=-1.0), "u_max"),
+    (ToolConfig, dict(laser_range=-0.4), "laser_range"),
+    (ToolConfig, dict(noise_sigma=-1e-3), "noise_sigma"),
+    (ToolConfig, dict(beam_x=()), "beam_x"),
+    (SurfaceConfig, dict(nx=0), "nx"),
+    (SurfaceConfig, dict(h=float("inf")), "h"),
+    (SimConfig, dict(duration=0.015), "duration"),
+    # regressions found by the hypothesis test below
+    (RobotConfig, dict(u_max=10**400), "u_max"),
+    (RobotConfig, dict(d=(10**400,) * 6), "d"),
+    (SweepConfig, dict(seeds=5), "seeds"),
+    (SimConfig, dict(dt=5e-324), "duration"),
+])
+def test_bad_values_raise_naming_field(cls, kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        cls(**kwargs)
+
+
+def test_experiment_checks_types_and_dt():
+    with pytest.raises(ValueError, match="robot"):
+        ExperimentConfig(robot="ur10")
+    with pytest.raises(ValueError, match="dt"):
+        ExperimentConfig(mpc=MPCConfig(dt=0.02))
+    c = default_config().replace(mpc=MPCConfig(horizon=5))
+    assert c.mpc.horizon == 5 and hash(c) == hash(default_config().replace(mpc=MPCConfig(horizon=5)))
+
+
+def test_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        default_config().mpc.horizon = 3
+
+
+_GARBAGE = st.one_of(
+    st.none(), st.booleans(), st.integers(), st.integers(min_value=-10**400, max_value=10**400),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=5), st.binary(max_size=4),
+    st.complex_numbers(), st.lists(st.one_of(st.floats(), st.integers(), st.text(max_size=2)), max_size=12),
+    st.tuples(st.floats(-10, 10), st.floats(-10, 10)), st.just(()), st.dictionaries(st.text(max_size=2), st.integers(),
+                                                                                      max_size=2),
+)
+_CLASSES = [RobotConfig, ToolConfig, SurfaceConfig, TaskConfig, MPCConfig, EstimatorConfig, SimConfig, SweepConfig]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.data())
+def test_garbage_raises_valueerror_or_constructs(data):
+    cls = data.draw(st.sampled_from(_CLASSES))
+    names = [f.name for f in dataclasses.fields(cls)]
+    chosen = data.draw(st.lists(st.sampled_from(names), min_size=1, max_size=3, unique=True))
+    kwargs = {n: data.draw(_GARBAGE) for n in chosen}
+    try:
+        obj = cls(**kwargs)
+    except ValueError:
+        return
+    # Constructed: it must be hashable (static jit argument) and equal to a copy.
+    assert hash(obj) == hash(dataclasses.replace(obj))
