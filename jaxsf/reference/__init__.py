@@ -1,0 +1,17 @@
+"""Independent reference implementation of the MPC OCP (SPEC eq. 19) in CasADi.
+
+Nothing here imports the JAX task/kinematics code: the kinematics, surface
+models and task errors are re-derived from ``shared/SPEC.md`` in CasADi SX so
+that :mod:`jaxsf.tasks` and the JAX solver can be checked against it.
+"""
+from jaxsf.reference.casadi_ocp import (  # noqa: F401
+    OCPSolution,
+    ReferenceOCP,
+    get_solver,
+    kkt_residuals,
+    rollout,
+    shift_warm,
+    solve,
+    surface_param_vector,
+    task_errors_ref,
+)
