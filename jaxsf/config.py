@@ -193,6 +193,7 @@ class MPCConfig:
     max_ls: int = 12  # backtracking steps per iteration
     mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
+    hessian: str = "exact"  # "exact": GN + convexified residual curvature; "gauss_newton": GN only
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
@@ -203,6 +204,8 @@ class MPCConfig:
         _int_in("max_ls", self.max_ls, 1, 60)
         _positive("mu_init", self.mu_init, upper=1e3)
         _positive("mu_cold", self.mu_cold, upper=1e3)
+        if self.hessian not in ("gauss_newton", "exact"):
+            raise ValueError(f"hessian must be 'gauss_newton' or 'exact', got {self.hessian!r}")
 
 
 @dataclass(frozen=True)

@@ -333,6 +333,16 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         q = gx + m * (-mu / sl_x + mu / su_x)
         R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
         Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
+        if cfg.hessian == "exact":
+            def ell2(x, ek):
+                ee = ocp_mod.tasks.task_errors(x, st.kind, data.surf, data.frame, data.task, st.robot, st.tool)
+                return jnp.sum(w * ek * ee)
+            S = jax.vmap(jax.hessian(ell2))(sol.X, E)  # sum_i w_i e_i Hess(e_i)
+            S = 0.5 * (S + jnp.swapaxes(S, 1, 2))
+            lam_, V = jnp.linalg.eigh(S)
+            # Convexify: keep the residual curvature where it is positive only.
+            S = jnp.einsum("nij,nj,nkj->nik", V, jnp.maximum(lam_, 0.0), V)
+            Q = Q + 2.0 * c * m[:, :, None] * S
         dU, dX = riccati_solve(A, B, Q, q, R, r)
         # Fraction to boundary (primal and dual separately), active stages only.
         tau = jnp.maximum(0.99, 1.0 - mu)
@@ -355,9 +365,14 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             Ut, Xt = sol.U + a * dU, sol.X + a * dX
             return _merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
 
+        # Near the solution the predicted decrease is below the rounding of
+        # phi (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise,
+        # so allow an increase at the level of machine precision (as IPOPT).
+        slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
+
         def ls_cond(ls):
             a, k, phi = ls
-            return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi)
+            return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi + slack)
 
         def ls_body(ls):
             a, k, _ = ls

@@ -1,0 +1,177 @@
+"""The closed loop (SPEC "Closed loop") as a ``lax.scan`` over control steps.
+
+Each 10 ms step: scan the true surface with the laser, update the estimate
+(rolling buffer + fit), solve the MPC warm-started from the shifted previous
+solution, apply the safe u_0 to the plant, and log the true task errors.
+
+    loop_init(static, run)          -> LoopState
+    loop_advance(static, run, s, n) -> (LoopState, StepLog stacked over n steps)
+    closed_loop(static, run)        -> (LoopState, StepLog over all steps)
+
+``static`` (:class:`LoopStatic`) holds everything that shapes the program
+(model kind, padded horizon, configuration, plant); ``run``
+(:class:`RunParams`) holds the arrays of one run (true surface, frame, MPC
+task parameters, active horizon, noise key).  Functions are unbatched; the
+sweep vmaps them.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxsf import estimation, plants, sensor, solver, tasks
+from jaxsf.config import ExperimentConfig
+from jaxsf.ocp import OCPStatic, make_data
+from jaxsf.surfaces import BSpline, SurfaceFrame
+
+
+class LoopStatic(NamedTuple):
+    """Static structure of a closed loop (hashable)."""
+
+    kind: str  # surface model used by the MPC: "quadratic" | "rbfn" | "ground_truth"
+    horizon: int  # padded MPC horizon N (the active one is RunParams.horizon <= N)
+    cfg: ExperimentConfig
+    plant: str = "double_integrator"
+
+    @property
+    def ocp(self) -> OCPStatic:
+        return OCPStatic(self.kind, self.horizon, self.cfg.mpc.dt, self.cfg.robot, self.cfg.tool)
+
+
+class RunParams(NamedTuple):
+    """Traced parameters of one run.
+
+    spline: the ground-truth surface (BSpline); frame: its SurfaceFrame;
+    task: the MPC's TaskParams (the evaluation always uses cfg.task);
+    horizon: () int, active horizon (<= LoopStatic.horizon);
+    key: PRNG key for sensor noise; plant: plant parameters (None for the
+    double integrator).
+    """
+
+    spline: BSpline
+    frame: SurfaceFrame
+    task: tasks.TaskParams
+    horizon: jnp.ndarray
+    key: jnp.ndarray
+    plant: object = None
+
+
+class LoopState(NamedTuple):
+    x: jnp.ndarray  # (12,) plant state
+    est: estimation.EstimatorState
+    sol: solver.Solution  # last MPC solution (warm start of the next step)
+    key: jnp.ndarray
+    k: jnp.ndarray  # () step counter
+    ik_residual: jnp.ndarray  # () start-pose IK residual
+
+
+class StepLog(NamedTuple):
+    """Per-step record (stacked over steps by the scan)."""
+
+    x: jnp.ndarray  # (12,) state x_{k+1} after the step
+    u: jnp.ndarray  # (6,) applied input u_k
+    e: jnp.ndarray  # (5,) true task errors e_true(x_{k+1})
+    cost: jnp.ndarray  # () dt [e^T W e + lam u^T u], Table I weights
+    mpc_status: jnp.ndarray  # () solver status code
+    mpc_iterations: jnp.ndarray  # ()
+    mpc_kkt: jnp.ndarray  # ()
+    mpc_objective: jnp.ndarray  # () the MPC's own (predicted) objective
+    fallback: jnp.ndarray  # () bool, the applied input came from the fallback
+    est_status: jnp.ndarray  # ()
+    est_iterations: jnp.ndarray  # ()
+    n_valid: jnp.ndarray  # () valid laser points this step
+
+
+def _scan(static: LoopStatic, run: RunParams, x, key):
+    cfg = static.cfg
+    noisy = cfg.tool.noise_sigma > 0.0
+    return sensor.scan(x[:6], "ground_truth", run.spline, run.frame, cfg.robot, cfg.tool,
+                       key if noisy else None)
+
+
+def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
+    """Start state (SPEC): at rest on the true surface by IK, the buffer filled
+    with the first scan repeated, the first estimate, a cold MPC start."""
+    cfg = static.cfg
+    x0, ik_res = tasks.start_state(run.spline, run.frame, cfg)
+    key, sk = jax.random.split(run.key)
+    sc = _scan(static, run, x0, sk)
+    gt = run.spline if static.kind == "ground_truth" else None
+    est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt)
+    return LoopState(x0, est, solver.cold_solution(static.horizon), key, jnp.asarray(0), ik_res)
+
+
+def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
+    """One control step; returns (next state, StepLog)."""
+    cfg = static.cfg
+    st = static.ocp
+    key, sk = jax.random.split(s.key)
+    sc = _scan(static, run, s.x, sk)
+    # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
+    stepped = estimation.estimator_step(static.kind, s.est, sc, cfg.estimator)
+    est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
+    data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
+    warm = solver.shift(s.sol)
+    sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
+    u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
+    x_next = plants.plant_step(static.plant, run.plant, s.x, u, cfg.sim.dt)
+    # A failed solve is not a warm start: keep the shifted previous plan.
+    sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
+    ev = tasks.task_params(cfg.task)
+    e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
+    cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
+    log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
+                  est.status, est.iterations, jnp.sum(sc.valid))
+    return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual), log
+
+
+def loop_advance(static: LoopStatic, run: RunParams, s: LoopState, n_steps: int):
+    """Advance ``n_steps`` (static) control steps; logs stacked on axis 0."""
+    return jax.lax.scan(lambda c, _: loop_step(static, run, c), s, None, length=n_steps)
+
+
+def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):
+    """A whole run: (final LoopState, StepLog with a leading axis of n_steps)."""
+    n = static.cfg.sim.n_steps if n_steps is None else n_steps
+    return loop_advance(static, run, loop_init(static, run), n)
+
+
+def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizon: int, seed: int = 0,
+             task: tasks.TaskParams | None = None, plant=None) -> RunParams:
+    """RunParams for one run with the configuration's task parameters."""
+    return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,
+                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant)
+
+
+class RunSummary(NamedTuple):
+    """Per-run metrics of SPEC "What is measured per run"."""
+
+    J: jnp.ndarray  # () closed-loop objective
+    rms_e: jnp.ndarray  # (5,) RMS of each true task error
+    max_abs_u: jnp.ndarray  # ()
+    max_abs_qd: jnp.ndarray  # ()
+    max_abs_q: jnp.ndarray  # ()
+    status_counts: jnp.ndarray  # (4,) steps per solver status code
+    fallbacks: jnp.ndarray  # () steps that applied the fallback input
+    mean_iterations: jnp.ndarray  # ()
+    max_iterations: jnp.ndarray  # ()
+    max_kkt: jnp.ndarray  # ()
+
+
+def summarize(log: StepLog) -> RunSummary:
+    """Metrics from a StepLog with a leading step axis."""
+    codes = jnp.arange(4)
+    return RunSummary(
+        J=jnp.sum(log.cost),
+        rms_e=jnp.sqrt(jnp.mean(log.e ** 2, axis=0)),
+        max_abs_u=jnp.max(jnp.abs(log.u)),
+        max_abs_qd=jnp.max(jnp.abs(log.x[:, 6:])),
+        max_abs_q=jnp.max(jnp.abs(log.x[:, :6])),
+        status_counts=jnp.sum(log.mpc_status[:, None] == codes[None, :], axis=0),
+        fallbacks=jnp.sum(log.fallback),
+        mean_iterations=jnp.mean(log.mpc_iterations.astype(jnp.float64)),
+        max_iterations=jnp.max(log.mpc_iterations),
+        max_kkt=jnp.max(log.mpc_kkt),
+    )
