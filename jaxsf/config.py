@@ -193,7 +193,7 @@ class MPCConfig:
     max_ls: int = 12  # backtracking steps per iteration
     mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
-    hessian: str = "exact"  # "exact": GN + convexified residual curvature; "gauss_newton": GN only
+    hessian: str = "exact"  # "exact": Newton (GN + residual curvature, GN step where not PD); "gauss_newton"
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)

@@ -333,17 +333,17 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         q = gx + m * (-mu / sl_x + mu / su_x)
         R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
         Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-        if cfg.hessian == "exact":
-            def ell2(x, ek):
-                ee = ocp_mod.tasks.task_errors(x, st.kind, data.surf, data.frame, data.task, st.robot, st.tool)
-                return jnp.sum(w * ek * ee)
-            S = jax.vmap(jax.hessian(ell2))(sol.X, E)  # sum_i w_i e_i Hess(e_i)
-            S = 0.5 * (S + jnp.swapaxes(S, 1, 2))
-            lam_, V = jnp.linalg.eigh(S)
-            # Convexify: keep the residual curvature where it is positive only.
-            S = jnp.einsum("nij,nj,nkj->nik", V, jnp.maximum(lam_, 0.0), V)
-            Q = Q + 2.0 * c * m[:, :, None] * S
         dU, dX = riccati_solve(A, B, Q, q, R, r)
+        if cfg.hessian == "exact":
+            # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
+            # Riccati pivots are the Schur complements of the reduced Hessian,
+            # so a failed Cholesky (non-finite step) means it is not positive
+            # definite: then keep the Gauss-Newton step (always well defined).
+            S = jax.vmap(lambda x, we: ocp_mod.tasks.task_residual_curvature(
+                x, we, st.kind, data.surf, data.frame, data.task, st.robot, st.tool))(sol.X, m * w * E)
+            dUn, dXn = riccati_solve(A, B, Q + 2.0 * c * S, q, R, r)
+            newton_ok = jnp.all(jnp.isfinite(dUn)) & jnp.all(jnp.isfinite(dXn))
+            dU, dX = jnp.where(newton_ok, dUn, dU), jnp.where(newton_ok, dXn, dX)
         # Fraction to boundary (primal and dual separately), active stages only.
         tau = jnp.maximum(0.99, 1.0 - mu)
         dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)

@@ -113,3 +113,29 @@ def task_errors_and_jacobian(x, kind: str, surf_params, frame: SurfaceFrame, tas
     de5_dqd = ry_w @ Jp
     J = jnp.concatenate([Je, jnp.zeros((5, 6)).at[4].set(de5_dqd)], axis=1)
     return e, J
+
+
+def task_residual_curvature(x, we, kind: str, surf_params, frame: SurfaceFrame, task: TaskParams,
+                            robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """S = sum_i we_i Hess_x e_i(x), (12, 12), the second-order part of the
+    Hessian of sum_i w_i e_i^2 / 2 when ``we = w * e`` (held fixed).
+
+    Uses the structure of the errors: e_1..e_4 depend on q only and e_5 is
+    linear in qd, so the qd-qd block is zero, the q-q block is the Hessian of
+    psi(q) = sum_i we_i e_i(q, qd) and the q-qd block is d/dq (we_5 r_y^T J_p).
+    """
+    q, qd = x[:6], x[6:]
+
+    def psi(qq):
+        return jnp.sum(we * task_errors(jnp.concatenate([qq, qd]), kind, surf_params, frame, task, robot, tool))
+
+    Hqq = jax.jacfwd(jax.grad(psi))(q)
+
+    def de5_dqd(qq):
+        T = kinematics.task_pose(qq, robot, tool)
+        Jp = jax.jacfwd(lambda q3: kinematics.task_position(q3, robot, tool))(qq)
+        return we[4] * (T[:3, 1] @ Jp)
+
+    C = jax.jacfwd(de5_dqd)(q)  # C[j, i] = d/dq_i (we_5 de_5/dqd_j)
+    Z = jnp.zeros((6, 6))
+    return jnp.block([[0.5 * (Hqq + Hqq.T), C.T], [C, Z]])

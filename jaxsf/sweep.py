@@ -1,0 +1,285 @@
+"""The sweep: many closed loops (surfaces x models x horizons) in one call.
+
+Recipe::
+
+    groups = plan(sweep_cfg, strategy)          # one batch per model (padded horizons)
+    runs   = build_runs(groups, cfg)            # stacked RunParams per group
+    state  = init(groups, runs)                 # one jitted call, all groups
+    for chunk in time chunks:                   # progress bar + atomic checkpoint
+        state, logs = advance(groups, runs, state, chunk)
+    results = summaries(logs)                   # per-run metrics -> CSV / JSON
+
+Horizons are handled by *padding*: every run of a model is solved as an
+N_max-stage OCP whose stages beyond its own horizon are masked (no cost, no
+bounds, zero inputs; see :func:`jaxsf.ocp.make_data`), so one batch holds all
+nine horizons and one program is compiled per model.  ``strategy="group"``
+compiles one program per (model, horizon) instead: fewer flops (no padding)
+but nine times the compilation; :mod:`sims.sweep` reports both.
+
+Each group's batch is split over ``jax.devices()`` with ``shard_map`` (every
+device runs its own runs and its own solver loops, so results do not depend
+on how the runs are split).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from typing import Dict, List, NamedTuple, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsf import simulation as sim
+from jaxsf.config import ExperimentConfig, SweepConfig
+from jaxsf.surfaces import make_bspline, surface_frame
+
+STRATEGIES = ("pad", "group")
+
+
+class RunKey(NamedTuple):
+    seed: int
+    model: str
+    horizon: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.model}_N{self.horizon:02d}_s{self.seed}"
+
+
+class Group(NamedTuple):
+    """One batch: a static loop structure and the runs it holds."""
+
+    static: sim.LoopStatic
+    keys: Tuple[RunKey, ...]
+
+
+def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant: str = "double_integrator",
+         exclude: Sequence[RunKey] = ()) -> List[Group]:
+    """Split the sweep into batches ("pad": one per model; "group": one per model and horizon)."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    skip = set(exclude)
+    groups = []
+    for model in sweep.models:
+        keys = [RunKey(s, model, n) for n in sweep.horizons for s in sweep.seeds]
+        keys = [k for k in keys if k not in skip]
+        if not keys:
+            continue
+        if strategy == "pad":
+            buckets = {max(k.horizon for k in keys): keys}
+        else:
+            buckets = {}
+            for k in keys:
+                buckets.setdefault(k.horizon, []).append(k)
+        for n_pad, ks in sorted(buckets.items()):
+            est = dataclasses.replace(cfg.estimator, model=model)
+            groups.append(Group(sim.LoopStatic(model, n_pad, cfg.replace(estimator=est), plant), tuple(ks)))
+    return groups
+
+
+def _n_devices() -> int:
+    return len(jax.devices())
+
+
+def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None) -> sim.RunParams:
+    """Stacked RunParams of a group, padded (by repeating the last run) to a
+    multiple of the device count so the batch splits evenly."""
+    frame = surface_frame(cfg.surface)
+    runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed)
+            for k in group.keys]
+    mult = n_pad_to or _n_devices()
+    while len(runs) % mult:
+        runs.append(runs[-1])
+    return jax.tree.map(lambda *a: jnp.stack(a), *runs)
+
+
+def _sharded(fn):
+    """Apply a batched fn over the leading axis, split across all devices."""
+    devs = jax.devices()
+    if len(devs) == 1:
+        return fn
+    mesh = jax.sharding.Mesh(np.array(devs), ("runs",))
+    spec = jax.sharding.PartitionSpec("runs")
+    return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+
+def make_init(groups: Sequence[Group]):
+    """jitted (runs per group) -> (LoopState per group), all groups in one call."""
+    statics = tuple(g.static for g in groups)
+
+    def init(runs):
+        return tuple(_sharded(jax.vmap(lambda r, st=st: sim.loop_init(st, r)))(rs)
+                     for st, rs in zip(statics, runs))
+
+    return jax.jit(init)
+
+
+def make_advance(groups: Sequence[Group], n_steps: int):
+    """jitted (runs, states) -> (states, logs), ``n_steps`` steps for every run of every group."""
+    statics = tuple(g.static for g in groups)
+
+    def advance(runs, states):
+        out = []
+        for st, rs, ss in zip(statics, runs, states):
+            f = _sharded(jax.vmap(lambda r, s, st=st: sim.loop_advance(st, r, s, n_steps)))
+            s2, logs = f(rs, ss)
+            # The scan stacks steps on axis 1 (after the batch axis).
+            out.append((s2, logs))
+        return tuple(o[0] for o in out), tuple(o[1] for o in out)
+
+    return jax.jit(advance)
+
+
+# --------------------------------------------------------------------------
+# Results: atomic files, checkpoints, summaries
+# --------------------------------------------------------------------------
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    """Write a file atomically (temp file in the same folder + os.replace)."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str, obj) -> None:
+    atomic_write_bytes(path, json.dumps(obj, indent=1, sort_keys=True).encode())
+
+
+def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> str:
+    """Hash of everything that determines a run's result (the run key aside)."""
+    return hashlib.sha256((repr(cfg) + plant + extra).encode()).hexdigest()[:16]
+
+
+SUMMARY_FIELDS = ("J", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",
+                  "mean_iterations", "max_iterations", "max_kkt")
+
+
+def run_record(key: RunKey, summary: sim.RunSummary, fingerprint: str, extra: Dict | None = None) -> Dict:
+    """A JSON-ready record of one finished run."""
+    rec = {"seed": key.seed, "model": key.model, "horizon": key.horizon, "fingerprint": fingerprint}
+    for f in SUMMARY_FIELDS:
+        v = np.asarray(getattr(summary, f))
+        rec[f] = v.tolist() if v.ndim else v.item()
+    if extra:
+        rec.update(extra)
+    return rec
+
+
+def validate_record(rec) -> Dict:
+    """Check a loaded run record; raise ValueError naming what is wrong."""
+    if not isinstance(rec, dict):
+        raise ValueError(f"run record must be a JSON object, got {type(rec).__name__}")
+    for f in ("seed", "model", "horizon", "fingerprint") + SUMMARY_FIELDS:
+        if f not in rec:
+            raise ValueError(f"run record lacks field {f!r}")
+    j = rec["J"]
+    if not isinstance(j, (int, float)) or isinstance(j, bool) or not np.isfinite(j) or j < 0:
+        raise ValueError(f"run record field 'J' must be a finite non-negative number, got {j!r}")
+    if not isinstance(rec["rms_e"], list) or len(rec["rms_e"]) != 5:
+        raise ValueError("run record field 'rms_e' must be a list of 5 numbers")
+    if not isinstance(rec["status_counts"], list) or len(rec["status_counts"]) != 4:
+        raise ValueError("run record field 'status_counts' must be a list of 4 integers")
+    return rec
+
+
+class RunStore:
+    """Finished runs, one JSON file each (written atomically) under ``root/runs``.
+
+    A file that is missing, unreadable, truncated, malformed or from another
+    configuration (fingerprint) does not count as finished: it is reported
+    through ``problems`` and the run is recomputed.  Nothing is pickled.
+    """
+
+    def __init__(self, root: str, fingerprint: str):
+        self.dir = os.path.join(root, "runs")
+        self.fingerprint = fingerprint
+        self.problems: List[str] = []
+        os.makedirs(self.dir, exist_ok=True)
+
+    def path(self, key: RunKey) -> str:
+        return os.path.join(self.dir, key.name + ".json")
+
+    def load(self, key: RunKey):
+        p = self.path(key)
+        if not os.path.exists(p):
+            return None
+        try:
+            with open(p, "rb") as f:
+                rec = validate_record(json.loads(f.read().decode()))
+        except (ValueError, UnicodeDecodeError, OSError) as exc:
+            self.problems.append(f"{p}: {exc}; recomputing")
+            return None
+        if rec["fingerprint"] != self.fingerprint:
+            self.problems.append(f"{p}: from another configuration; recomputing")
+            return None
+        if (rec["seed"], rec["model"], rec["horizon"]) != tuple(key):
+            self.problems.append(f"{p}: holds another run; recomputing")
+            return None
+        return rec
+
+    def save(self, key: RunKey, rec: Dict) -> None:
+        atomic_write_json(self.path(key), rec)
+
+    def save_trace(self, key: RunKey, log) -> None:
+        buf = _npz_bytes({f: np.asarray(getattr(log, f)) for f in log._fields})
+        atomic_write_bytes(os.path.join(self.dir, key.name + ".npz"), buf)
+
+    def load_trace(self, key: RunKey):
+        p = os.path.join(self.dir, key.name + ".npz")
+        if not os.path.exists(p):
+            return None
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                return sim.StepLog(**{f: z[f] for f in sim.StepLog._fields})
+        except Exception as exc:  # noqa: BLE001  (a corrupt file is reported, never used)
+            self.problems.append(f"{p}: {exc}; ignored")
+            return None
+
+
+def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
+    import io
+    b = io.BytesIO()
+    np.savez(b, **arrays)
+    return b.getvalue()
+
+
+def save_checkpoint(path: str, fingerprint: str, steps_done: int, tree) -> None:
+    """Atomically save a pytree of arrays (loop states + logs so far)."""
+    leaves = jax.tree.leaves(tree)
+    arrays = {f"a{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["meta"] = np.frombuffer(json.dumps({"fingerprint": fingerprint, "steps_done": steps_done,
+                                               "n": len(leaves)}).encode(), dtype=np.uint8)
+    atomic_write_bytes(path, _npz_bytes(arrays))
+
+
+def load_checkpoint(path: str, fingerprint: str, like):
+    """(steps_done, tree) from a checkpoint that matches ``fingerprint`` and the
+    structure of ``like``; (0, None) when absent, corrupt or mismatched."""
+    if not os.path.exists(path):
+        return 0, None, None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            leaves = [z[f"a{i}"] for i in range(meta["n"])]
+    except Exception as exc:  # noqa: BLE001
+        return 0, None, f"{path}: unreadable checkpoint ({exc}); starting over"
+    if meta.get("fingerprint") != fingerprint:
+        return 0, None, f"{path}: checkpoint from another configuration; starting over"
+    like_leaves, treedef = jax.tree.flatten(like)
+    if len(leaves) != len(like_leaves) or any(a.shape != np.shape(b) for a, b in zip(leaves, like_leaves)):
+        return 0, None, f"{path}: checkpoint does not match this sweep; starting over"
+    return int(meta["steps_done"]), jax.tree.unflatten(treedef, [jnp.asarray(a) for a in leaves]), None
