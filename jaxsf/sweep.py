@@ -23,6 +23,7 @@ on how the runs are split).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -107,7 +108,8 @@ def _sharded(fn):
     return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
 
-def make_init(groups: Sequence[Group]):
+@functools.lru_cache(maxsize=16)
+def make_init(groups: Tuple[Group, ...]):
     """jitted (runs per group) -> (LoopState per group), all groups in one call."""
     statics = tuple(g.static for g in groups)
 
@@ -118,7 +120,8 @@ def make_init(groups: Sequence[Group]):
     return jax.jit(init)
 
 
-def make_advance(groups: Sequence[Group], n_steps: int):
+@functools.lru_cache(maxsize=16)
+def make_advance(groups: Tuple[Group, ...], n_steps: int):
     """jitted (runs, states) -> (states, logs), ``n_steps`` steps for every run of every group."""
     statics = tuple(g.static for g in groups)
 
@@ -267,8 +270,9 @@ def save_checkpoint(path: str, fingerprint: str, steps_done: int, tree) -> None:
 
 
 def load_checkpoint(path: str, fingerprint: str, like):
-    """(steps_done, tree) from a checkpoint that matches ``fingerprint`` and the
-    structure of ``like``; (0, None) when absent, corrupt or mismatched."""
+    """(steps_done, tree, problem) from a checkpoint that matches ``fingerprint``
+    and the structure of ``like``; (0, None, message) when absent, corrupt or
+    mismatched."""
     if not os.path.exists(path):
         return 0, None, None
     try:
@@ -283,3 +287,140 @@ def load_checkpoint(path: str, fingerprint: str, like):
     if len(leaves) != len(like_leaves) or any(a.shape != np.shape(b) for a, b in zip(leaves, like_leaves)):
         return 0, None, f"{path}: checkpoint does not match this sweep; starting over"
     return int(meta["steps_done"]), jax.tree.unflatten(treedef, [jnp.asarray(a) for a in leaves]), None
+
+
+# --------------------------------------------------------------------------
+# The orchestrator
+# --------------------------------------------------------------------------
+
+class SweepResult(NamedTuple):
+    records: List[Dict]  # one per run, in plan order (model, horizon, seed)
+    computed: int  # runs computed in this call (the rest came from the store)
+    wall_s: float  # wall time of this call's computation (compile included)
+    compile_s: float  # time of the first (compiling) call
+    problems: List[str]  # store/checkpoint files that were rejected
+
+
+def all_keys(sweep: SweepConfig) -> List[RunKey]:
+    return [RunKey(s, m, n) for m in sweep.models for n in sweep.horizons for s in sweep.seeds]
+
+
+def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",
+              chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
+              save_traces: bool = True, max_chunks: int | None = None) -> SweepResult:
+    """Run every run of ``sweep`` not already finished under ``out_dir``.
+
+    All unfinished runs advance together, ``chunk_steps`` control steps per
+    jitted call; after every call the loop states and logs so far are saved
+    atomically to ``out_dir/checkpoint.npz``, so a killed sweep resumes where
+    it stopped, and finished runs are stored one file each under
+    ``out_dir/runs`` (never recomputed).  Returns the records of all runs.
+    ``max_chunks`` stops after that many chunks (leaving the checkpoint), as
+    an interruption would; the records of unfinished runs are then absent.
+    """
+    import time
+
+    from tqdm.auto import tqdm
+
+    n_steps = cfg.sim.n_steps
+    if not isinstance(chunk_steps, int) or chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+    chunk = min(chunk_steps, n_steps)
+    while n_steps % chunk:
+        chunk -= 1
+    fp = config_fingerprint(cfg, plant)
+    store = RunStore(out_dir, fp)
+    keys = all_keys(sweep)
+    done = {}
+    for k in keys:
+        rec = store.load(k)
+        if rec is not None:
+            done[k] = rec
+    groups = plan(sweep, cfg, strategy, plant, exclude=list(done))
+    t0 = time.perf_counter()
+    compile_s = 0.0
+    computed = 0
+    if groups:
+        runs = tuple(build_runs(g, cfg) for g in groups)
+        init_fn = make_init(tuple(groups))
+        adv_fn = make_advance(tuple(groups), chunk)
+        ck_path = os.path.join(out_dir, "checkpoint.npz")
+        ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk))
+        t_c = time.perf_counter()
+        states = init_fn(runs)
+        jax.block_until_ready(states)
+        logs = None
+        steps_done = 0
+        meta = peek_checkpoint(ck_path)
+        if meta is not None and meta.get("fingerprint") == ck_fp and 0 < meta.get("steps_done", 0) < n_steps:
+            steps_done, tree, msg = _load_full_checkpoint(ck_path, ck_fp, states, adv_fn, runs,
+                                                          int(meta["steps_done"]))
+            if tree is not None:
+                states, logs = tree
+            else:
+                store.problems.append(msg)
+        elif meta is not None:
+            store.problems.append(f"{ck_path}: checkpoint from another sweep or unreadable; starting over")
+        bar = tqdm(total=n_steps, initial=steps_done, desc=f"sweep ({sum(len(g.keys) for g in groups)} runs)",
+                   unit="step", disable=not progress)
+        first = True
+        n_chunks = 0
+        while steps_done < n_steps:
+            if max_chunks is not None and n_chunks >= max_chunks:
+                bar.close()
+                return SweepResult([done[k] for k in keys if k in done], 0, time.perf_counter() - t0, compile_s,
+                                   store.problems)
+            n_chunks += 1
+            states, new_logs = adv_fn(runs, states)
+            jax.block_until_ready(new_logs)
+            if first:
+                compile_s = time.perf_counter() - t_c
+                first = False
+            new_logs = jax.tree.map(np.asarray, new_logs)
+            logs = new_logs if logs is None else jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), logs,
+                                                               new_logs)
+            steps_done += chunk
+            if steps_done < n_steps:
+                save_checkpoint(ck_path, ck_fp, steps_done, (states, logs))
+            bar.update(chunk)
+        bar.close()
+        for g, glog in zip(groups, logs):
+            for i, k in enumerate(g.keys):
+                log_i = jax.tree.map(lambda a: a[i], glog)
+                rec = run_record(k, jax.tree.map(np.asarray, sim.summarize(log_i)), fp)
+                if save_traces:
+                    store.save_trace(k, log_i)
+                store.save(k, rec)
+                done[k] = rec
+                computed += 1
+        if os.path.exists(ck_path):
+            os.unlink(ck_path)
+    return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems)
+
+
+def peek_checkpoint(path: str):
+    """The metadata of a checkpoint, {} if unreadable, None if absent."""
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(bytes(z["meta"]).decode())
+    except Exception:  # noqa: BLE001
+        return {}
+
+
+def _load_full_checkpoint(path, fp, states, adv_fn, runs, steps_done):
+    """Reload (states, logs) whose log leaves have ``steps_done`` steps."""
+    logs_shape = jax.eval_shape(adv_fn, runs, states)[1]
+
+    def grow(sds):
+        shape = list(sds.shape)
+        shape[1] = steps_done
+        return np.zeros(shape, sds.dtype)
+
+    like = (states, jax.tree.map(grow, logs_shape))
+    n, tree, msg = load_checkpoint(path, fp, like)
+    if tree is None:
+        return 0, None, msg
+    st, lg = tree
+    return n, (st, jax.tree.map(np.asarray, lg)), None

@@ -1,0 +1,189 @@
+"""The 270-run sweep (SPEC "The sweep"): ``python -m sims.sweep [--quick] [--out DIR]``.
+
+Writes DIR/results.csv, DIR/results.json, DIR/fig4.png, DIR/fig5.png,
+DIR/fig6.png, DIR/trace_<run>.png and prints the paper's claims table.
+Finished runs live under DIR/runs (one JSON + one NPZ each); an interrupted
+sweep resumes from DIR/checkpoint.npz when rerun with the same command.
+
+``--roughness`` runs the whole sweep at amplitudes 0.025, 0.05 and 0.10 m
+(DIR/amp_<A>/...) and prints which model and horizon suit which surface.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+
+def _parse(argv):
+    from jaxsf.config import HORIZONS, MODEL_KINDS
+
+    p = argparse.ArgumentParser(prog="python -m sims.sweep", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 2 surfaces, 3 horizons, 1 s")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="surface seeds (default 0..9)")
+    p.add_argument("--models", nargs="+", default=None, choices=MODEL_KINDS)
+    p.add_argument("--horizons", type=int, nargs="+", default=None, help=f"default {HORIZONS}")
+    p.add_argument("--duration", type=float, default=None, help="seconds per run (default 6.0)")
+    p.add_argument("--amplitude", type=float, default=None, help="surface coefficient half-range [m] (0.05)")
+    p.add_argument("--roughness", action="store_true", help="study amplitudes 0.025, 0.05, 0.10 m")
+    p.add_argument("--strategy", default="pad", choices=("pad", "group"),
+                   help="pad: one batch per model, horizons padded (default); group: one per model and horizon")
+    p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
+    p.add_argument("--plant", default="double-integrator", help="plant (double-integrator; MJX plants if installed)")
+    p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
+    p.add_argument("--bench", default=None, help="timing JSON of sims.bench_mpc for Fig. 6 and claim 5")
+    p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def configs(args, amplitude=None):
+    """(ExperimentConfig, SweepConfig) from the CLI options (validated)."""
+    import dataclasses
+
+    import jaxsf
+
+    cfg = jaxsf.default_config()
+    sweep = jaxsf.default_sweep()
+    if args.quick:
+        sweep = jaxsf.SweepConfig(seeds=(0, 1), models=sweep.models, horizons=(1, 5, 20))
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=1.0))
+    sweep = jaxsf.SweepConfig(seeds=tuple(args.seeds) if args.seeds else sweep.seeds,
+                              models=tuple(args.models) if args.models else sweep.models,
+                              horizons=tuple(args.horizons) if args.horizons else sweep.horizons)
+    if args.duration is not None:
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=args.duration))
+    amp = amplitude if amplitude is not None else args.amplitude
+    if amp is not None:
+        cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
+    if args.weights:
+        from jaxsf.tuning import load_weights
+
+        cfg = cfg.replace(task=load_weights(args.weights))
+    return cfg, sweep
+
+
+def _plant_name(s: str) -> str:
+    return s.replace("-", "_")
+
+
+def load_timing(path):
+    if path is None or not os.path.exists(path):
+        return None
+    with open(path) as f:
+        data = json.load(f)
+    if not isinstance(data, dict) or "mpc" not in data:
+        raise ValueError(f"{path}: not a timing file of sims.bench_mpc (no 'mpc' table)")
+    return data
+
+
+def one_sweep(args, cfg, sweep, out):
+    from jaxsf import report
+    from jaxsf.sweep import RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint, run_sweep
+    import jax
+
+    report.ensure_dir(out)
+    plant = _plant_name(args.plant)
+    print(f"sweep: {len(sweep.seeds)} surfaces x {len(sweep.models)} models x {len(sweep.horizons)} horizons = "
+          f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
+          f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
+    res = run_sweep(sweep, cfg, out, strategy=args.strategy, chunk_steps=args.chunk, plant=plant,
+                    progress=not args.no_progress)
+    for p in res.problems:
+        print("note:", p)
+    records = res.records
+    meta = {"computed_runs": res.computed, "wall_s": res.wall_s, "first_call_s": res.compile_s,
+            "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
+            "strategy": args.strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
+            "n_steps": cfg.sim.n_steps}
+    print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)")
+    atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
+    atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
+    timing = load_timing(args.bench or os.path.join(out, "bench_mpc.json"))
+    rows = report.claims(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
+    atomic_write_json(os.path.join(out, "claims.json"), rows)
+    report.fig5(records, os.path.join(out, "fig5.png"))
+    report.fig6(timing, os.path.join(out, "fig6.png"))
+    store = RunStore(out, config_fingerprint(cfg, plant))
+    first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
+    key = first
+    if args.trace:
+        m, n, s = args.trace.rsplit("_", 2)
+        key = RunKey(int(s.lstrip("s")), m, int(n.lstrip("N")))
+    log = store.load_trace(key)
+    if log is not None:
+        _fig4(cfg, key, log, os.path.join(out, "fig4.png"))
+        report.trace_figure(log, os.path.join(out, f"trace_{key.name}.png"), title=key.name,
+                            u_max=cfg.robot.u_max, qd_max=cfg.robot.qd_max, dt=cfg.sim.dt)
+    print()
+    print(report.claims_table(rows))
+    return records, rows
+
+
+def _fig4(cfg, key, log, path):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsf import kinematics, report
+    from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
+
+    sp = make_bspline(key.seed, cfg.surface)
+    fr = surface_frame(cfg.surface)
+    P = jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool)))(
+        jnp.asarray(log.x))
+    h = jax.jit(lambda x, y: bspline_height(sp, x, y))
+    report.fig4(lambda x, y: float(h(x, y)), np.asarray(P), path,
+                title=f"surface {key.seed} and the task-frame path ({key.name})")
+
+
+def roughness_table(per_amp):
+    """Which model and horizon suit which surface amplitude."""
+    lines = ["amplitude  best model (median J)        knee horizon per model (smallest N within 10% of its best)"]
+    for amp, records in per_amp:
+        models = sorted({r["model"] for r in records})
+        horizons = sorted({r["horizon"] for r in records})
+        med = {m: {n: float(np.median([r["J"] for r in records if r["model"] == m and r["horizon"] == n]))
+                   for n in horizons} for m in models}
+        est = [m for m in models if m != "ground_truth"] or models
+        best = min(est, key=lambda m: min(med[m].values()))
+        knees = []
+        for m in models:
+            jbest = min(med[m].values())
+            knee = min(n for n in horizons if med[m][n] <= 1.1 * jbest)
+            knees.append(f"{m}: N={knee} (J={med[m][knee]:.3g})")
+        lines.append(f"{amp:<10g} {best:<10s} J={min(med[best].values()):.3g}   " + "; ".join(knees))
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.roughness:
+            per_amp = []
+            for amp in (0.025, 0.05, 0.10):
+                cfg, sweep = configs(args, amplitude=amp)
+                print(f"\n=== amplitude {amp} m ===")
+                records, _ = one_sweep(args, cfg, sweep, os.path.join(args.out, f"amp_{amp:g}"))
+                per_amp.append((amp, records))
+            print("\n" + roughness_table(per_amp))
+        else:
+            cfg, sweep = configs(args)
+            one_sweep(args, cfg, sweep, args.out)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    t = time.time()
+    rc = main()
+    print(f"total {time.time() - t:.1f} s")
+    sys.exit(rc)

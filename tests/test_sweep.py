@@ -1,0 +1,100 @@
+"""The closed loop and the sweep: batch = single runs, limits, resume, bad files."""
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import jaxsf
+from jaxsf import simulation as sim
+from jaxsf import sweep as sw
+from jaxsf.surfaces import make_bspline, surface_frame
+
+
+def _cfg(duration):
+    cfg = jaxsf.default_config()
+    return cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration))
+
+
+def test_plan_pad_and_group():
+    cfg = jaxsf.default_config()
+    sweep = jaxsf.SweepConfig(seeds=(0, 1), models=("rbfn", "quadratic"), horizons=(1, 5, 20))
+    pad = sw.plan(sweep, cfg, "pad")
+    assert [g.static.kind for g in pad] == ["rbfn", "quadratic"]
+    assert all(g.static.horizon == 20 and len(g.keys) == 6 for g in pad)
+    assert all(g.static.cfg.estimator.model == g.static.kind for g in pad)
+    grp = sw.plan(sweep, cfg, "group")
+    assert sorted((g.static.kind, g.static.horizon) for g in grp) == sorted(
+        (m, n) for m in ("rbfn", "quadratic") for n in (1, 5, 20))
+    excl = sw.plan(sweep, cfg, "pad", exclude=[sw.RunKey(0, "rbfn", 1)])
+    assert len(excl[0].keys) == 5
+    with pytest.raises(ValueError, match="strategy"):
+        sw.plan(sweep, cfg, "bogus")
+
+
+@pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
+def test_batched_sweep_equals_single_runs(model):
+    """50-step closed loops, 1 surface, 2 horizons: the padded, vmapped batch of
+    the sweep equals separate single runs to 1e-9; limits hold at every step."""
+    cfg = _cfg(0.5)
+    sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
+    (group,) = sw.plan(sweep, cfg, "pad")
+    runs = sw.build_runs(group, cfg, n_pad_to=1)
+    states = sw.make_init((group,))((runs,))
+    _, (logs,) = sw.make_advance((group,), 50)((runs,), states)
+    single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
+    frame = surface_frame(cfg.surface)
+    for i, key in enumerate(group.keys):
+        log1 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
+        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(float(np.sum(logs.cost[i])), float(np.sum(log1.cost)), rtol=1e-9)
+    u = np.asarray(logs.u)
+    qd = np.asarray(logs.x)[..., 6:]
+    assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
+    assert np.max(np.abs(qd)) <= cfg.robot.qd_max
+    # The two horizons give different closed loops (the mask really acts).
+    assert np.max(np.abs(np.asarray(logs.u[0]) - np.asarray(logs.u[1]))) > 1e-6
+
+
+def test_resume_recomputes_nothing_and_is_identical(tmp_path):
+    cfg = _cfg(0.1)
+    sweep = jaxsf.SweepConfig(seeds=(0, 1), models=("ground_truth",), horizons=(1, 2))
+    ref = sw.run_sweep(sweep, cfg, str(tmp_path / "ref"), chunk_steps=5, progress=False)
+    assert ref.computed == 4
+    out = str(tmp_path / "run")
+    part = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False, max_chunks=1)
+    assert part.computed == 0 and os.path.exists(os.path.join(out, "checkpoint.npz"))
+    rest = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
+    assert rest.computed == 4 and not os.path.exists(os.path.join(out, "checkpoint.npz"))
+    again = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
+    assert again.computed == 0
+    strip = lambda recs: [{k: v for k, v in r.items()} for r in recs]  # noqa: E731
+    assert strip(rest.records) == strip(ref.records) == strip(again.records)
+    # A truncated or malformed record is reported and recomputed, never used.
+    key = sw.RunKey(1, "ground_truth", 2)
+    path = os.path.join(out, "runs", key.name + ".json")
+    with open(path, "r+b") as f:
+        f.truncate(17)
+    with open(os.path.join(out, "runs", sw.RunKey(0, "ground_truth", 1).name + ".json"), "w") as f:
+        json.dump({"seed": 0, "J": "nan"}, f)
+    fixed = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
+    assert fixed.computed == 2
+    assert len(fixed.problems) == 2 and all("recomputing" in p for p in fixed.problems)
+    assert strip(fixed.records) == strip(ref.records)
+
+
+def test_validate_record_rejects_garbage():
+    with pytest.raises(ValueError):
+        sw.validate_record([1, 2])
+    with pytest.raises(ValueError, match="lacks field"):
+        sw.validate_record({"seed": 0})
+    good = {"seed": 0, "model": "rbfn", "horizon": 1, "fingerprint": "x", "J": 1.0, "rms_e": [0.0] * 5,
+            "max_abs_u": 0.0, "max_abs_qd": 0.0, "max_abs_q": 0.0, "status_counts": [1, 0, 0, 0], "fallbacks": 0,
+            "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0}
+    assert sw.validate_record(dict(good)) == good
+    for bad in ({"J": float("nan")}, {"J": -1.0}, {"J": True}, {"rms_e": [0.0]}, {"status_counts": "x"}):
+        with pytest.raises(ValueError):
+            sw.validate_record({**good, **bad})
