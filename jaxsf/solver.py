@@ -96,6 +96,7 @@ class _IPState(NamedTuple):
     it: jnp.ndarray
     backtracks: jnp.ndarray
     done: jnp.ndarray
+    use_gn: jnp.ndarray  # () bool: take a Gauss-Newton step (the last Newton system was not PD)
 
 
 # --------------------------------------------------------------------------
@@ -221,8 +222,16 @@ def _reduced_gradient(dt, gu, gx):
     return red, jnp.concatenate([lq, lqd], axis=1)
 
 
-def _kkt(dt, data: OCPData, c, sol: Solution, E, J, mu, bnds):
-    """IPOPT-scaled KKT error E_mu: (error, stationarity, complementarity).
+class _KKTParts(NamedTuple):
+    stat: jnp.ndarray  # () inf-norm of the reduced gradient of the Lagrangian
+    s_d: jnp.ndarray  # () IPOPT's dual scaling
+    s_c: jnp.ndarray  # () IPOPT's complementarity scaling
+    zs: jnp.ndarray  # (N, 36) products z * s (zero on padding stages)
+    m: jnp.ndarray  # (N, 1) stage mask
+
+
+def _kkt_parts(dt, data: OCPData, c, sol: Solution, E, J, bnds) -> _KKTParts:
+    """The mu-independent parts of IPOPT's scaled KKT error.
 
     Stationarity is the inf-norm of the reduced gradient of the Lagrangian
     (the costates are the dynamics multipliers, so the state rows vanish
@@ -242,13 +251,21 @@ def _kkt(dt, data: OCPData, c, sol: Solution, E, J, mu, bnds):
     n_all = (NU + 2 * NX) * n_act
     s_d = jnp.maximum(_S_MAX, (jnp.sum(jnp.abs(lam)) + zsum) / n_all) / _S_MAX
     s_c = jnp.maximum(_S_MAX, zsum / n_z) / _S_MAX
+    zs = jnp.concatenate([sol.zl_u * sl_u, sol.zu_u * su_u, sol.zl_x * sl_x, sol.zu_x * su_x], axis=1)
+    return _KKTParts(stat, s_d, s_c, zs, m)
 
-    def cres(z, s, mm):
-        return jnp.max(jnp.abs(z * s - mu) * mm)
 
-    comp = jnp.maximum(jnp.maximum(cres(sol.zl_u, sl_u, m), cres(sol.zu_u, su_u, m)),
-                       jnp.maximum(cres(sol.zl_x, sl_x, m), cres(sol.zu_x, su_x, m)))
-    return jnp.maximum(stat / s_d, comp / s_c), stat, comp
+def _kkt_error(p: _KKTParts, mu):
+    """E_mu = max(stat / s_d, max|z s - mu| / s_c) and the complementarity."""
+    comp = jnp.max(jnp.abs(p.zs - mu) * p.m)
+    return jnp.maximum(p.stat / p.s_d, comp / p.s_c), comp
+
+
+def _kkt(dt, data: OCPData, c, sol: Solution, E, J, mu, bnds):
+    """IPOPT-scaled KKT error E_mu: (error, stationarity, complementarity)."""
+    p = _kkt_parts(dt, data, c, sol, E, J, bnds)
+    err, comp = _kkt_error(p, mu)
+    return err, p.stat, comp
 
 
 def _merit(data, c, U, X, E, mu, bnds):
@@ -314,7 +331,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     kkt0, stat0, comp0 = _kkt(st.dt, data, c, sol0, E0, J0, 0.0, bnds)
     finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0)) & jnp.isfinite(kkt0)
     state0 = _IPState(sol0, E0, J0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
-                      (kkt0 <= tol) | ~ok | ~finite0)
+                      (kkt0 <= tol) | ~ok | ~finite0, jnp.asarray(False))
 
     def cond(s: _IPState):
         return (~s.done) & (s.it < cfg.max_iter)
@@ -333,26 +350,28 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         q = gx + m * (-mu / sl_x + mu / su_x)
         R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
         Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-        dU, dX = riccati_solve(A, B, Q, q, R, r)
         if cfg.hessian == "exact":
             # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
             # Riccati pivots are the Schur complements of the reduced Hessian,
             # so a failed Cholesky (non-finite step) means it is not positive
-            # definite: then keep the Gauss-Newton step (always well defined).
+            # definite: then the iteration takes no step and the next one
+            # uses the Gauss-Newton Hessian (always positive definite).
             S = jax.vmap(lambda x, we: ocp_mod.tasks.task_residual_curvature(
                 x, we, st.kind, data.surf, data.frame, data.task, st.robot, st.tool))(sol.X, m * w * E)
-            dUn, dXn = riccati_solve(A, B, Q + 2.0 * c * S, q, R, r)
-            newton_ok = jnp.all(jnp.isfinite(dUn)) & jnp.all(jnp.isfinite(dXn))
-            dU, dX = jnp.where(newton_ok, dUn, dU), jnp.where(newton_ok, dXn, dX)
+            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * S
+        dU, dX = riccati_solve(A, B, Q, q, R, r)
+        step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+        dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
         # Fraction to boundary (primal and dual separately), active stages only.
         tau = jnp.maximum(0.99, 1.0 - mu)
         dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)
         a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dUa, tau), _ftb(su_u, -dUa, tau)),
                           jnp.minimum(_ftb(sl_x, dXa, tau), _ftb(su_x, -dXa, tau)))
-        dzl_u = m * (mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU)
-        dzu_u = m * (mu / su_u - sol.zu_u + sol.zu_u / su_u * dU)
-        dzl_x = m * (mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX)
-        dzu_x = m * (mu / su_x - sol.zu_x + sol.zu_x / su_x * dX)
+        m_ok = m * step_ok
+        dzl_u = m_ok * (mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU)
+        dzu_u = m_ok * (mu / su_u - sol.zu_u + sol.zu_u / su_u * dU)
+        dzl_x = m_ok * (mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX)
+        dzu_x = m_ok * (mu / su_x - sol.zu_x + sol.zu_x / su_x * dX)
         a_d = jnp.minimum(jnp.minimum(_ftb(jnp.where(act, sol.zl_u, 1.0), dzl_u, tau),
                                       _ftb(jnp.where(act, sol.zu_u, 1.0), dzu_u, tau)),
                           jnp.minimum(_ftb(jnp.where(act, sol.zl_x, 1.0), dzl_x, tau),
@@ -392,14 +411,16 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
                        zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
         En, Jn = ocp_mod.stage_errors_and_jacobians(st, data, X)
         # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
+        parts = _kkt_parts(st.dt, data, c, new, En, Jn, bnds)
         for _ in range(2):
-            e_mu, _, _ = _kkt(st.dt, data, c, new, En, Jn, new.mu, bnds)
+            e_mu, _ = _kkt_error(parts, new.mu)
             mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
             new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
-        kkt, stat, comp = _kkt(st.dt, data, c, new, En, Jn, 0.0, bnds)
+        kkt, comp = _kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
                   & jnp.isfinite(kkt))
-        return _IPState(new, En, Jn, kkt, stat, comp, s.it + 1, s.backtracks + nbt, (kkt <= tol) | ~finite)
+        return _IPState(new, En, Jn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
+                        (kkt <= tol) | ~finite, ~step_ok & ~s.use_gn)
 
     s = jax.lax.while_loop(cond, body, state0)
     finite = (jnp.all(jnp.isfinite(s.sol.U)) & jnp.all(jnp.isfinite(s.E)) & jnp.isfinite(s.kkt))
