@@ -149,6 +149,30 @@ def cold_solution(horizon: int) -> Solution:
 # Riccati recursion for the barrier QP
 # --------------------------------------------------------------------------
 
+def chol_solve_small(H, rhs):
+    """Solve H X = rhs for a small SPD H (n x n, n static) by an unrolled
+    Cholesky factorisation and two triangular solves, written elementwise.
+
+    Under ``vmap`` this vectorises over the batch, where LAPACK's potrf would
+    run once per problem (and per stage); a matrix that is not positive
+    definite yields NaN (sqrt of a negative pivot), which callers test for.
+    """
+    n = H.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = H[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.where(d > 0.0, d, jnp.nan))
+        for i in range(j + 1, n):
+            L[i][j] = (H[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (rhs[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
 def riccati_solve(A, B, Q, q, R, r):
     """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
@@ -168,8 +192,7 @@ def riccati_solve(A, B, Q, q, R, r):
         H = BtP @ B + jnp.diag(Rk)
         G = BtP @ A
         g = rk + B.T @ p
-        L = jnp.linalg.cholesky(H)
-        sol = jax.scipy.linalg.cho_solve((L, True), jnp.concatenate([G, g[:, None]], axis=1))
+        sol = chol_solve_small(H, jnp.concatenate([G, g[:, None]], axis=1))
         K, kff = -sol[:, :NX], -sol[:, NX]
         P_new = Qk + A.T @ P @ A + G.T @ K
         P_new = 0.5 * (P_new + P_new.T)
