@@ -34,6 +34,8 @@ class LoopStatic(NamedTuple):
     horizon: int  # padded MPC horizon N (the active one is RunParams.horizon <= N)
     cfg: ExperimentConfig
     plant: str = "double_integrator"
+    # "exact" (B-spline intersection) or a name from jaxsf.mjx_sensor.register_scene
+    sensor: str = "exact"
 
     @property
     def ocp(self) -> OCPStatic:
@@ -47,7 +49,8 @@ class RunParams(NamedTuple):
     task: the MPC's TaskParams (the evaluation always uses cfg.task);
     horizon: () int, active horizon (<= LoopStatic.horizon);
     key: PRNG key for sensor noise; plant: plant parameters (None for the
-    double integrator).
+    double integrator); sensor: sensor parameters (None for the exact sensor,
+    the run's surface index in the scene for an mjx-ray sensor).
     """
 
     spline: BSpline
@@ -56,6 +59,7 @@ class RunParams(NamedTuple):
     horizon: jnp.ndarray
     key: jnp.ndarray
     plant: object = None
+    sensor: object = None
 
 
 class LoopState(NamedTuple):
@@ -65,6 +69,7 @@ class LoopState(NamedTuple):
     key: jnp.ndarray
     k: jnp.ndarray  # () step counter
     ik_residual: jnp.ndarray  # () start-pose IK residual
+    pstate: object = None  # plant internal state (plants.plant_init); None for the double integrator
 
 
 class StepLog(NamedTuple):
@@ -82,11 +87,17 @@ class StepLog(NamedTuple):
     est_status: jnp.ndarray  # ()
     est_iterations: jnp.ndarray  # ()
     n_valid: jnp.ndarray  # () valid laser points this step
+    tau_peak: jnp.ndarray = None  # (6,) peak |joint torque| in the step [N m], NaN without a torque model
 
 
 def _scan(static: LoopStatic, run: RunParams, x, key):
     cfg = static.cfg
     noisy = cfg.tool.noise_sigma > 0.0
+    if static.sensor != "exact":
+        from jaxsf import mjx_sensor  # lazy: MJX only when asked for
+
+        return mjx_sensor.scan(static.sensor, run.sensor, x[:6], run.frame, cfg.robot, cfg.tool,
+                               key if noisy else None)
     return sensor.scan(x[:6], "ground_truth", run.spline, run.frame, cfg.robot, cfg.tool,
                        key if noisy else None)
 
@@ -100,7 +111,8 @@ def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     sc = _scan(static, run, x0, sk)
     gt = run.spline if static.kind == "ground_truth" else None
     est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt)
-    return LoopState(x0, est, solver.cold_solution(static.horizon), key, jnp.asarray(0), ik_res)
+    return LoopState(x0, est, solver.cold_solution(static.horizon), key, jnp.asarray(0), ik_res,
+                     plants.plant_init(static.plant, run.plant, x0))
 
 
 def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
@@ -116,15 +128,15 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
     warm = solver.shift(s.sol)
     sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
     u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
-    x_next = plants.plant_step(static.plant, run.plant, s.x, u, cfg.sim.dt)
+    x_next, pstate = plants.plant_advance(static.plant, run.plant, s.pstate, s.x, u, cfg.sim.dt)
     # A failed solve is not a warm start: keep the shifted previous plan.
     sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
     ev = tasks.task_params(cfg.task)
     e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
     cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
     log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
-                  est.status, est.iterations, jnp.sum(sc.valid))
-    return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual), log
+                  est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate))
+    return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual, pstate), log
 
 
 def loop_advance(static: LoopStatic, run: RunParams, s: LoopState, n_steps: int):
@@ -139,10 +151,10 @@ def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):
 
 
 def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizon: int, seed: int = 0,
-             task: tasks.TaskParams | None = None, plant=None) -> RunParams:
+             task: tasks.TaskParams | None = None, plant=None, sensor=None) -> RunParams:
     """RunParams for one run with the configuration's task parameters."""
     return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,
-                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant)
+                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor)
 
 
 class RunSummary(NamedTuple):
