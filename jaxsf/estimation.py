@@ -248,13 +248,14 @@ class _LM(NamedTuple):
     done: jnp.ndarray  # () bool
 
 
-def _lm_setup(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig):
+def _lm_setup(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, mu=None):
     n = cfg.n_rbf
+    mu = cfg.mu_rbf if mu is None else mu
     lo, hi = rbfn_bounds(buffer, cfg)
     theta = jnp.clip(rbfn_pack(params), lo, hi)  # warm start projected onto the moved box
 
     def evaluate(th):
-        r, J = rbfn_residual_jacobian(th, buffer, cfg.mu_rbf, n)
+        r, J = rbfn_residual_jacobian(th, buffer, mu, n)
         return r @ r, J.T @ r, J.T @ J
 
     c, g, H = evaluate(theta)
@@ -307,18 +308,30 @@ def _lm_iteration(st: _LM, evaluate, lo, hi) -> _LM:
     return new._replace(done=_converged(new, lo, hi))
 
 
-def rbfn_fit(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, max_iter: int | None = None) -> FitResult:
+def rbfn_fit(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, max_iter: int | None = None,
+             mu=None, fixed_iter: bool = False) -> FitResult:
     """Projected LM on eq. 6 for the RBFN from ``params`` (warm start), at
     most ``max_iter`` (static; default ``cfg.max_iter``) trials, stopping
     early on convergence (status OK, else MAX_ITER).  Returns the estimate
     (within the bounds of :func:`rbfn_bounds`), the trial count and the cost.
+
+    ``mu``: optional traced regularisation weight replacing ``cfg.mu_rbf``.
+    ``fixed_iter`` (static): run exactly ``max_iter`` trials in a fori_loop,
+    trials after convergence frozen (same result as the default while_loop),
+    so that reverse-mode differentiation goes through the iterations.
     """
     max_iter = cfg.max_iter if max_iter is None else max_iter
-    st, evaluate, lo, hi = _lm_setup(params, buffer, cfg)
-    # while_loop: measured as fast as a fixed fori_loop with frozen trials and
-    # faster than an unrolled one (CPU, 10 trials), and it stops on convergence.
-    st = jax.lax.while_loop(lambda s: (s.k < max_iter) & ~s.done,
-                            lambda s: _lm_iteration(s, evaluate, lo, hi), st)
+    st, evaluate, lo, hi = _lm_setup(params, buffer, cfg, mu)
+    if fixed_iter:
+        def frozen(_, s):
+            new = _lm_iteration(s, evaluate, lo, hi)
+            return jax.tree.map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
+        st = jax.lax.fori_loop(0, max_iter, frozen, st)
+    else:
+        # while_loop: measured as fast as a fixed fori_loop with frozen trials and
+        # faster than an unrolled one (CPU, 10 trials), and it stops on convergence.
+        st = jax.lax.while_loop(lambda s: (s.k < max_iter) & ~s.done,
+                                lambda s: _lm_iteration(s, evaluate, lo, hi), st)
     status = jnp.where(st.done, STATUS_OK, STATUS_MAX_ITER).astype(jnp.int32)
     return FitResult(rbfn_unpack(st.theta, cfg.n_rbf), status, st.k, st.cost)
 
@@ -388,27 +401,29 @@ def rbfn_reseed(params: RBFNParams, buffer: Buffer, scan: Scan, cfg: EstimatorCo
 
 # ---------------------------------------------------------------- the estimator API
 
-def _fit(kind: str, params, buffer: Buffer, scan: Scan, cfg: EstimatorConfig) -> FitResult:
+def _fit(kind: str, params, buffer: Buffer, scan: Scan, cfg: EstimatorConfig, mu=None,
+         fixed_iter: bool = False) -> FitResult:
     if kind == "quadratic":
-        return quadratic_fit(buffer, cfg.mu_quad)
+        return quadratic_fit(buffer, cfg.mu_quad if mu is None else mu)
     params = rbfn_reseed(params, buffer, scan, cfg)
     if not cfg.rbfn_restart:
-        return rbfn_fit(params, buffer, cfg)
+        return rbfn_fit(params, buffer, cfg, mu=mu, fixed_iter=fixed_iter)
     # Warm start and cold start (SPEC initial estimate on the newest scan); keep
     # the lower cost.  Two loops one after the other: on CPU measured faster
     # than vmapping the pair (batched LAPACK calls and a select-driven loop).
-    warm = rbfn_fit(params, buffer, cfg)
-    cold = rbfn_fit(rbfn_initial(scan, cfg), buffer, cfg)
+    warm = rbfn_fit(params, buffer, cfg, mu=mu, fixed_iter=fixed_iter)
+    cold = rbfn_fit(rbfn_initial(scan, cfg), buffer, cfg, mu=mu, fixed_iter=fixed_iter)
     take_cold = cold.cost < warm.cost  # False for NaN
     return jax.tree.map(lambda c, w: jnp.where(take_cold, c, w), cold, warm)
 
 
-def _update(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig, buffer: Buffer) -> EstimatorState:
+def _update(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig, buffer: Buffer, mu=None,
+            fixed_iter: bool = False) -> EstimatorState:
     """Refit on ``buffer`` unless the scan is empty or the fit is non-finite."""
     _, ok = clean_points(scan.points, scan.valid)
 
     def refit(_):
-        fit = _fit(kind, state.params, buffer, scan, cfg)
+        fit = _fit(kind, state.params, buffer, scan, cfg, mu, fixed_iter)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(fit.params)]))
         finite = finite & jnp.isfinite(fit.cost)
         params = jax.tree.map(lambda new, old: jnp.where(finite, new, old), fit.params, state.params)
@@ -421,14 +436,18 @@ def _update(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig, 
     return jax.lax.cond(jnp.any(ok), refit, keep, None)
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "cfg"))
-def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig(), params=None) -> EstimatorState:
+@functools.partial(jax.jit, static_argnames=("kind", "cfg", "fixed_iter"))
+def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig(), params=None, mu=None,
+                   fixed_iter: bool = False) -> EstimatorState:
     """State at t = 0 (SPEC): buffer = the first scan repeated, and the t = 0
     update from the initial estimate (quadratic: the exact fit; RBFN: up to
     ``cfg.max_iter`` LM trials from a = 0, eps = eps_init, centres at the scan
     points).  ``params`` is required for ``"ground_truth"`` (e.g. the true
     BSpline) and passed through; it is ignored otherwise.  The closed loop
-    calls this at step 0 and :func:`estimator_step` at every later step."""
+    calls this at step 0 and :func:`estimator_step` at every later step.
+    ``mu`` (optional, traced) replaces the model's ``cfg.mu_quad``/``cfg.mu_rbf``
+    and ``fixed_iter`` (static) makes the RBFN fit reverse-differentiable
+    (see :func:`rbfn_fit`); both serve gradient-based tuning."""
     models.check_kind(kind)
     buffer = init_buffer(scan, cfg.buffer_len)
     zero, i0 = jnp.asarray(0.0), jnp.int32(0)
@@ -437,22 +456,26 @@ def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig
             raise ValueError("estimator_init('ground_truth', ...) needs params (the true surface)")
         return EstimatorState(params, buffer, jnp.int32(STATUS_GROUND_TRUTH), i0, zero)
     p0 = QuadraticParams(jnp.zeros(6)) if kind == "quadratic" else rbfn_initial(scan, cfg)
-    cost0 = quadratic_cost(p0, buffer, cfg.mu_quad) if kind == "quadratic" else rbfn_cost(p0, buffer, cfg.mu_rbf)
+    if mu is None:
+        mu = cfg.mu_quad if kind == "quadratic" else cfg.mu_rbf
+    cost0 = quadratic_cost(p0, buffer, mu) if kind == "quadratic" else rbfn_cost(p0, buffer, mu)
     state = EstimatorState(p0, buffer, jnp.int32(STATUS_EMPTY_SCAN), i0, cost0)
-    return _update(kind, state, scan, cfg, buffer)
+    return _update(kind, state, scan, cfg, buffer, mu, fixed_iter)
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "cfg"))
-def estimator_step(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig = EstimatorConfig()) -> EstimatorState:
+@functools.partial(jax.jit, static_argnames=("kind", "cfg", "fixed_iter"))
+def estimator_step(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig = EstimatorConfig(), mu=None,
+                   fixed_iter: bool = False) -> EstimatorState:
     """One control-step update: push ``scan`` (n_beams points) into the buffer
     and refit, warm-started from ``state.params``.  Ground truth: params pass
     through unchanged (the buffer still rolls, status GROUND_TRUTH).  Same
-    shapes in and out, so it composes with lax.scan and vmap."""
+    shapes in and out, so it composes with lax.scan and vmap.  ``mu`` and
+    ``fixed_iter``: as for :func:`estimator_init`."""
     models.check_kind(kind)
     buffer = push(state.buffer, scan)
     if kind == "ground_truth":
         return state._replace(buffer=buffer, status=jnp.int32(STATUS_GROUND_TRUTH), iterations=jnp.int32(0))
-    return _update(kind, state, scan, cfg, buffer)
+    return _update(kind, state, scan, cfg, buffer, mu, fixed_iter)
 
 
 # ---------------------------------------------------------------- scan sequences (tests, figures, benchmarks)

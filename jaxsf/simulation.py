@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import estimation, plants, sensor, solver, tasks
+from jaxsf import estimation, implicit, plants, sensor, solver, tasks
 from jaxsf.config import ExperimentConfig
 from jaxsf.ocp import OCPStatic, make_data
 from jaxsf.surfaces import BSpline, SurfaceFrame
@@ -36,6 +36,16 @@ class LoopStatic(NamedTuple):
     plant: str = "double_integrator"
     # "exact" (B-spline intersection) or a name from jaxsf.mjx_sensor.register_scene
     sensor: str = "exact"
+    # Reverse-mode path (gradient-based tuning): the MPC differentiated
+    # implicitly (jaxsf.implicit), warm starts without gradient, the RBFN fit
+    # in fixed iterations (fori_loop), each step rematerialised (jax.checkpoint)
+    # so memory stays O(steps x state).  Same values as the default path.
+    differentiable: bool = False
+    # With differentiable: no gradient through the estimator's warm start (the
+    # previous estimate); it still flows through the buffer and mu.  The RBFN's
+    # warm-started LM chain has derivatives that grow exponentially with the
+    # steps (~1e25 after 30), so its exact gradient is useless for tuning.
+    detach_estimate: bool = False
 
     @property
     def ocp(self) -> OCPStatic:
@@ -50,7 +60,9 @@ class RunParams(NamedTuple):
     horizon: () int, active horizon (<= LoopStatic.horizon);
     key: PRNG key for sensor noise; plant: plant parameters (None for the
     double integrator); sensor: sensor parameters (None for the exact sensor,
-    the run's surface index in the scene for an mjx-ray sensor).
+    the run's surface index in the scene for an mjx-ray sensor); est_mu:
+    optional () estimator regularisation mu replacing cfg.estimator's
+    mu_quad / mu_rbf (traced, so it can be tuned).
     """
 
     spline: BSpline
@@ -60,6 +72,7 @@ class RunParams(NamedTuple):
     key: jnp.ndarray
     plant: object = None
     sensor: object = None
+    est_mu: object = None
 
 
 class LoopState(NamedTuple):
@@ -110,7 +123,8 @@ def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     key, sk = jax.random.split(run.key)
     sc = _scan(static, run, x0, sk)
     gt = run.spline if static.kind == "ground_truth" else None
-    est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt)
+    est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt, mu=run.est_mu,
+                                    fixed_iter=static.differentiable)
     return LoopState(x0, est, solver.cold_solution(static.horizon), key, jnp.asarray(0), ik_res,
                      plants.plant_init(static.plant, run.plant, x0))
 
@@ -122,11 +136,19 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
     key, sk = jax.random.split(s.key)
     sc = _scan(static, run, s.x, sk)
     # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
-    stepped = estimation.estimator_step(static.kind, s.est, sc, cfg.estimator)
+    prev = s.est
+    if static.differentiable and static.detach_estimate:
+        prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
+    stepped = estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
+                                        fixed_iter=static.differentiable)
     est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
     data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
     warm = solver.shift(s.sol)
-    sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
+    if static.differentiable:
+        warm = jax.lax.stop_gradient(warm)
+        sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)
+    else:
+        sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
     u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
     x_next, pstate = plants.plant_advance(static.plant, run.plant, s.pstate, s.x, u, cfg.sim.dt)
     # A failed solve is not a warm start: keep the shifted previous plan.
@@ -141,7 +163,10 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
 
 def loop_advance(static: LoopStatic, run: RunParams, s: LoopState, n_steps: int):
     """Advance ``n_steps`` (static) control steps; logs stacked on axis 0."""
-    return jax.lax.scan(lambda c, _: loop_step(static, run, c), s, None, length=n_steps)
+    step = lambda c, _: loop_step(static, run, c)  # noqa: E731
+    if static.differentiable:
+        step = jax.checkpoint(step)
+    return jax.lax.scan(step, s, None, length=n_steps)
 
 
 def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):

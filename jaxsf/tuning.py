@@ -1,0 +1,322 @@
+"""Gradient-based tuning of the MPC weights and the estimator's mu through the closed loop.
+
+The objective is SPEC's J (Table I weights, true task errors, summed over the
+run) as a function of the *MPC's own* cost weights w_1..w_5, lambda and the
+estimator's regularisation mu, all log-parametrised (:class:`TuneParams`),
+so every value stays positive and Adam's steps are relative changes.
+
+    J(theta) = sum_k dt [e_true(x_{k+1})^T W_I e_true(x_{k+1}) + lam_I u_k^T u_k]
+
+``jax.grad`` goes through the whole closed loop (:mod:`jaxsf.simulation` with
+``LoopStatic.differentiable``): the laser (fixed Newton iterations) and the
+estimator (the RBFN's 10 LM trials in a fori_loop, the quadratic's QR) are
+differentiated as they run; the MPC by the implicit function theorem at its
+solution (:mod:`jaxsf.implicit`), never through its iterations; the warm start
+carries no gradient; each step is rematerialised in the backward pass
+(``jax.checkpoint``), so memory is O(steps x loop state).
+
+Note: J is invariant to scaling w and lambda together (the MPC's minimiser
+does not change), so the gradient along log w + log lambda = const is zero:
+the tuner moves the *ratios*.
+
+Tuned values are stored as plain JSON (:func:`save_weights`) and read back
+validated (:func:`load_weights`); :func:`tuned_run` puts them into a run's
+:class:`~jaxsf.simulation.RunParams` for the sweep (the MPC's task and the
+estimator's mu live there; ``cfg.task`` stays Table I, the evaluation weights).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsf import simulation as sim
+from jaxsf import surfaces, tasks
+from jaxsf.config import MODEL_KINDS, ExperimentConfig, TaskConfig
+from jaxsf.tasks import N_TASKS
+
+TRAIN_SEEDS = tuple(range(100, 110))  # SPEC: tuning trains on 100..109
+EVAL_SEEDS = tuple(range(10))  # ... and reports on 0..9
+FORMAT = "jaxsf.tuned_weights"
+VERSION = 1
+
+
+class TuneParams(NamedTuple):
+    """Tuned parameters, natural logs: log_w (5,), log_lam (), log_mu ()."""
+
+    log_w: jnp.ndarray
+    log_lam: jnp.ndarray
+    log_mu: jnp.ndarray
+
+
+def estimator_mu(cfg: ExperimentConfig, kind: str) -> float:
+    """The configuration's mu of the estimator of model ``kind`` (ground truth:
+    no estimator, returns the RBFN one, which is then unused)."""
+    return cfg.estimator.mu_quad if kind == "quadratic" else cfg.estimator.mu_rbf
+
+
+def initial_params(cfg: ExperimentConfig, kind: str) -> TuneParams:
+    """theta of the configuration (Table I weights and SPEC mu by default)."""
+    f = lambda v: jnp.log(jnp.asarray(v, dtype=jnp.float64))  # noqa: E731
+    return TuneParams(f(cfg.task.weights), f(cfg.task.lam), f(estimator_mu(cfg, kind)))
+
+
+def apply_params(theta: TuneParams, run: sim.RunParams) -> sim.RunParams:
+    """``run`` with the MPC's weights, lambda and the estimator's mu from theta."""
+    task = run.task._replace(weights=jnp.exp(theta.log_w), lam=jnp.exp(theta.log_lam))
+    return run._replace(task=task, est_mu=jnp.exp(theta.log_mu))
+
+
+def closed_loop_cost(static: sim.LoopStatic, run: sim.RunParams, theta: TuneParams, n_steps: int):
+    """J of one run of ``n_steps`` (static) steps with the MPC tuned by theta.
+
+    ``static.differentiable`` must be True for reverse-mode (jax.grad); its
+    value is the same either way."""
+    _, log = sim.closed_loop(static, apply_params(theta, run), n_steps)
+    return jnp.sum(log.cost)
+
+
+def make_runs(seeds: Sequence[int], cfg: ExperimentConfig, horizon: int) -> sim.RunParams:
+    """RunParams batched over ``seeds`` (leading axis), true surfaces of those seeds."""
+    frame = surfaces.surface_frame(cfg.surface)
+    runs = [sim.make_run(surfaces.make_bspline(int(s), cfg.surface), frame, cfg, horizon, seed=int(s))
+            for s in seeds]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
+
+
+def batch_cost_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
+    """jit((theta, runs) -> per-run J (B,)), vmapped over the batch of runs."""
+    @jax.jit
+    def f(theta, runs):
+        return jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps))(runs)
+    return f
+
+
+def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
+    """jit((theta, runs) -> (mean J, dmeanJ/dtheta, per-run J)).  ``static``
+    is made differentiable here."""
+    static = static._replace(differentiable=True)
+
+    def mean_cost(theta, runs):
+        J = jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps))(runs)
+        return jnp.mean(J), J
+
+    vg = jax.value_and_grad(mean_cost, has_aux=True)
+
+    @jax.jit
+    def f(theta, runs):
+        (val, J), g = vg(theta, runs)
+        return val, g, J
+    return f
+
+
+# ---------------------------------------------------------------- Adam (Kingma & Ba 2015), by hand
+
+class AdamState(NamedTuple):
+    m: TuneParams  # first-moment estimate
+    v: TuneParams  # second-moment estimate
+    t: int  # steps taken
+
+
+def adam_init(theta: TuneParams) -> AdamState:
+    z = jax.tree.map(jnp.zeros_like, theta)
+    return AdamState(z, z, 0)
+
+
+def adam_step(theta: TuneParams, grad: TuneParams, state: AdamState, lr: float,
+              b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
+    """One Adam update with bias correction; returns (theta, state)."""
+    t = state.t + 1
+    m = jax.tree.map(lambda m_, g: b1 * m_ + (1.0 - b1) * g, state.m, grad)
+    v = jax.tree.map(lambda v_, g: b2 * v_ + (1.0 - b2) * g * g, state.v, grad)
+    c1, c2 = 1.0 - b1 ** t, 1.0 - b2 ** t
+    theta = jax.tree.map(lambda p, m_, v_: p - lr * (m_ / c1) / (jnp.sqrt(v_ / c2) + eps), theta, m, v)
+    return theta, AdamState(m, v, t)
+
+
+class TuneResult(NamedTuple):
+    theta: TuneParams  # the best iterate (lowest training J)
+    history: list  # per evaluated iterate: dict(iter, J, J_per_run, theta, grad_norm, seconds)
+    wall_s: float  # total wall time of the tuning loop [s]
+
+
+def tune(static: sim.LoopStatic, runs: sim.RunParams, theta0: TuneParams, iters: int, n_steps: int,
+         lr: float = 0.1, progress: bool = True, callback: Callable | None = None) -> TuneResult:
+    """Adam on the mean training J over the batch ``runs``, ``iters`` updates.
+
+    Each iteration evaluates J and its gradient at the current theta (so the
+    history holds iters + 1 points, the last one without an update) and keeps
+    the best iterate.  The loss Adam sees is J / J(theta0), which leaves the
+    steps unchanged (Adam is invariant to a constant scale) but makes eps
+    meaningful.  ``progress``: a tqdm bar.  ``callback(record)`` after each
+    evaluation (e.g. to save a partial curve)."""
+    vg = batch_value_and_grad_fn(static, n_steps)
+    theta, state = theta0, adam_init(theta0)
+    history, best, best_J, J0 = [], theta0, math.inf, None
+    t_start = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=iters + 1, desc=f"tune {static.kind} N={static.horizon}", unit="it")
+    for it in range(iters + 1):
+        t0 = time.perf_counter()
+        val, g, J = vg(theta, runs)
+        val = float(val)
+        if not (math.isfinite(val) and all(bool(jnp.all(jnp.isfinite(x))) for x in g)):
+            raise FloatingPointError(f"non-finite J or gradient at iteration {it}: J={val}")
+        J0 = val if J0 is None else J0
+        rec = dict(iter=it, J=val, J_per_run=[float(x) for x in J], theta=_theta_dict(theta),
+                   grad=_theta_dict(g), grad_norm=float(jnp.sqrt(sum(jnp.sum(x * x) for x in g))),
+                   seconds=time.perf_counter() - t0)
+        history.append(rec)
+        if val < best_J:
+            best, best_J = theta, val
+        if callback is not None:
+            callback(rec)
+        if bar is not None:
+            bar.set_postfix(J=f"{val:.4e}", rel=f"{val / J0:.4f}")
+            bar.update(1)
+        if it < iters:
+            theta, state = adam_step(theta, jax.tree.map(lambda x: x / J0, g), state, lr)
+    if bar is not None:
+        bar.close()
+    return TuneResult(best, history, time.perf_counter() - t_start)
+
+
+def _theta_dict(theta: TuneParams) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in theta._asdict().items()}
+
+
+# ---------------------------------------------------------------- JSON
+
+class TunedWeights(NamedTuple):
+    """Validated content of a tuned-weights file.
+
+    task: the MPC's TaskConfig (tuned weights and lambda, the file's refs);
+    estimator_mu: tuned mu of the model's estimator, or None (not tuned);
+    model, horizon: what it was tuned for; meta: the remaining fields."""
+
+    task: TaskConfig
+    estimator_mu: float | None
+    model: str
+    horizon: int
+    meta: dict
+
+
+def weights_record(theta: TuneParams, model: str, horizon: int, base: TaskConfig = TaskConfig(),
+                   **meta) -> dict:
+    """The JSON-able dict of :func:`save_weights` (values exp(theta))."""
+    return dict(format=FORMAT, version=VERSION, model=model, horizon=int(horizon),
+                weights=[float(v) for v in np.exp(np.asarray(theta.log_w))],
+                lam=float(np.exp(theta.log_lam)), estimator_mu=float(np.exp(theta.log_mu)),
+                x_ref=float(base.x_ref), v_ref=float(base.v_ref), **meta)
+
+
+def save_weights(path, theta: TuneParams, model: str, horizon: int, base: TaskConfig = TaskConfig(),
+                 **meta) -> dict:
+    """Write tuned values as plain JSON; ``meta`` (JSON-able) is stored alongside.
+    Returns the record written."""
+    rec = weights_record(theta, model, horizon, base, **meta)
+    with open(path, "w") as f:
+        json.dump(rec, f, indent=1, allow_nan=False)
+    return rec
+
+
+def _number(rec: dict, key: str, *, positive: bool, allow_none: bool = False):
+    v = rec.get(key)
+    if v is None and allow_none:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
+            (v <= 0 if positive else v < 0):
+        kind = "a finite number > 0" if positive else "a finite number >= 0"
+        raise ValueError(f"tuned weights: {key!r} must be {kind}, got {v!r}")
+    return float(v)
+
+
+def parse_weights(rec) -> TunedWeights:
+    """Validate a decoded record (see :func:`load_weights`)."""
+    if not isinstance(rec, dict):
+        raise ValueError(f"tuned weights: expected a JSON object, got {type(rec).__name__}")
+    if rec.get("format") != FORMAT or rec.get("version") != VERSION:
+        raise ValueError(f"tuned weights: expected format {FORMAT!r} version {VERSION}, "
+                         f"got {rec.get('format')!r} version {rec.get('version')!r}")
+    model = rec.get("model")
+    if model not in MODEL_KINDS:
+        raise ValueError(f"tuned weights: 'model' must be one of {MODEL_KINDS}, got {model!r}")
+    horizon = rec.get("horizon")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"tuned weights: 'horizon' must be an integer >= 1, got {horizon!r}")
+    w = rec.get("weights")
+    if not isinstance(w, list) or len(w) != N_TASKS:
+        raise ValueError(f"tuned weights: 'weights' must be a list of {N_TASKS} numbers, got {w!r}")
+    weights = tuple(_number({f"weights[{i}]": x}, f"weights[{i}]", positive=False) for i, x in enumerate(w))
+    lam = _number(rec, "lam", positive=False)
+    mu = _number(rec, "estimator_mu", positive=True, allow_none=True)
+    base = TaskConfig()
+    x_ref = base.x_ref if rec.get("x_ref") is None else _finite(rec, "x_ref")
+    v_ref = base.v_ref if rec.get("v_ref") is None else _finite(rec, "v_ref")
+    known = {"format", "version", "model", "horizon", "weights", "lam", "estimator_mu", "x_ref", "v_ref"}
+    try:
+        task = TaskConfig(weights=weights, lam=lam, x_ref=x_ref, v_ref=v_ref)
+    except ValueError as e:
+        raise ValueError(f"tuned weights: {e}") from e
+    return TunedWeights(task, mu, model, horizon, {k: v for k, v in rec.items() if k not in known})
+
+
+def _finite(rec: dict, key: str) -> float:
+    v = rec[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"tuned weights: {key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def load_weights(path) -> TunedWeights:
+    """Read and validate a file of :func:`save_weights`.
+
+    Raises ValueError (never KeyError/TypeError/JSONDecodeError) for a file
+    that is not valid JSON, has the wrong format tag or version, an unknown
+    model, a non-integer horizon, not exactly 5 weights, or a weight, lambda
+    or mu that is negative, non-finite or not a number (mu must be > 0 or
+    null).  OSError for a missing file passes through."""
+    with open(path) as f:
+        text = f.read()
+    try:
+        rec = json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    except ValueError as e:  # JSONDecodeError is a ValueError; NaN/Infinity literals too
+        raise ValueError(f"tuned weights: {path}: not valid JSON ({e})") from e
+    return parse_weights(rec)
+
+
+def params_from_weights(tuned: TunedWeights, cfg: ExperimentConfig) -> TuneParams:
+    """theta of a tuned file (mu: the configuration's when not tuned)."""
+    mu = estimator_mu(cfg, tuned.model) if tuned.estimator_mu is None else tuned.estimator_mu
+    f = lambda v: jnp.log(jnp.asarray(v, dtype=jnp.float64))  # noqa: E731
+    return TuneParams(f(tuned.task.weights), f(tuned.task.lam), f(mu))
+
+
+def tuned_run(run: sim.RunParams, tuned: TunedWeights, cfg: ExperimentConfig) -> sim.RunParams:
+    """``run`` with the MPC (task weights, lambda, references) and the
+    estimator's mu from a tuned file: how the sweep uses tuned weights.
+
+    The tuned values go into RunParams (what the MPC uses), never into
+    ``cfg.task``, which stays Table I because the closed loop evaluates J with it."""
+    run = run._replace(task=tasks.task_params(tuned.task))
+    return run._replace(est_mu=jnp.exp(params_from_weights(tuned, cfg).log_mu))
+
+
+def evaluate(static: sim.LoopStatic, seeds: Sequence[int], thetas: Sequence[TuneParams],
+             n_steps: int | None = None):
+    """J per seed (len(thetas), len(seeds)) of full closed loops (the fast,
+    non-differentiable path) with the MPC tuned by each theta, against the
+    true surfaces with Table I weights (``static.cfg.task`` must be Table I:
+    that is the evaluation J of :mod:`jaxsf.simulation`)."""
+    n = static.cfg.sim.n_steps if n_steps is None else n_steps
+    static = static._replace(differentiable=False)
+    runs = make_runs(seeds, static.cfg, static.horizon)
+    f = batch_cost_fn(static, n)
+    return np.stack([np.asarray(f(th, runs)) for th in thetas])

@@ -1,0 +1,214 @@
+"""Gradient-based tuning (issue 7): implicit MPC derivatives, the closed-loop
+gradient against finite differences, Adam, and the tuned-weights JSON.
+
+The closed-loop finite-difference checks compile the reverse-mode closed
+loop (minutes on a shared CPU) and are marked slow.
+"""
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from jaxsf import implicit, ocp, solver, surfaces, tasks, tuning
+from jaxsf import simulation as sim
+from jaxsf.config import ExperimentConfig, TaskConfig
+
+jax.config.update("jax_enable_x64", True)
+
+CFG = ExperimentConfig()
+N_OCP = 4
+
+
+# --------------------------------------------------------------- single OCPs
+
+def _ocp_case(name):
+    sp = surfaces.make_bspline(3, CFG.surface)
+    fr = surfaces.surface_frame(CFG.surface)
+    x0, _ = tasks.start_state(sp, fr, CFG)
+    if name == "fast":  # joints near the velocity limit: state bounds active along the horizon
+        x0 = x0.at[6:].set(jnp.array([0.9, -0.9, 0.5, 0.3, -0.2, 0.95]))
+    st = ocp.OCPStatic("ground_truth", N_OCP, CFG.mpc.dt, CFG.robot, CFG.tool)
+    return st, ocp.make_data(x0, sp, fr, tasks.task_params(CFG.task), N_OCP)
+
+
+def _unrolled_newton(st, data, sol, iters):
+    """Reference: the condensed barrier problem in U alone (X = rollout(x0, U)),
+    dense exact Hessian by autodiff, `iters` unrolled Newton steps from the
+    solver's solution (its value held constant) and differentiated through.
+    Each bound keeps the complementarity product z s of the solution as its
+    barrier weight, the system the implicit derivative linearises."""
+    c = CFG.mpc.obj_scale * st.dt
+    bnds = ocp.bounds(st.robot)
+    sl = solver._slacks(sol.U, sol.X, bnds, data.mask)
+    mus = [jax.lax.stop_gradient(z * s) for z, s in zip((sol.zl_u, sol.zu_u, sol.zl_x, sol.zu_x), sl)]
+
+    def phi(u):
+        U = u.reshape(sol.U.shape)
+        X = ocp.rollout(data.x0, U, st.dt)
+        s = solver._slacks(U, X, bnds, data.mask)
+        return c * ocp.objective(st, data, U, X) / st.dt - sum(jnp.sum(m * jnp.log(si)) for m, si in zip(mus, s))
+
+    u = jax.lax.stop_gradient(sol.U.reshape(-1))
+    for _ in range(iters):
+        u = u - jnp.linalg.solve(jax.hessian(phi)(u), jax.grad(phi)(u))
+    U = u.reshape(sol.U.shape)
+    return U, ocp.rollout(data.x0, U, st.dt)
+
+
+@pytest.mark.parametrize("case", ["rest", "fast"])
+def test_implicit_matches_unrolled_newton(case):
+    """dU/d(x0, weights, lambda, refs, surface) of the implicit VJP equals that
+    of a converged unrolled Newton solve, with active input ("rest": the
+    start accelerates at |u| = u_max) and state ("fast": |qd| near qd_max)
+    bounds.  Needs the true Hessian: the convexified or Gauss-Newton one
+    would not match."""
+    st, data = _ocp_case(case)
+    sol, status, _ = solver.solve(st, CFG.mpc, data, solver.cold_solution(N_OCP))
+    assert int(status) == solver.CONVERGED
+    assert float(jnp.max(jnp.abs(sol.U))) > 0.999 * CFG.robot.u_max  # an input bound is active
+    rU = jax.random.normal(jax.random.PRNGKey(0), sol.U.shape)
+    rX = jax.random.normal(jax.random.PRNGKey(1), sol.X.shape)
+
+    def f_imp(d):
+        s, _, _ = implicit.solve(st, CFG.mpc, d, solver.cold_solution(N_OCP))
+        return jnp.sum(rU * s.U) + jnp.sum(rX * s.X)
+
+    def f_ref(d):
+        U, X = _unrolled_newton(st, d, sol, 3)
+        return jnp.sum(rU * U) + jnp.sum(rX * X)
+
+    g_imp, g_ref = jax.jit(jax.grad(f_imp))(data), jax.jit(jax.grad(f_ref))(data)
+    for a, b in [(g_imp.x0, g_ref.x0), (g_imp.surf.coef, g_ref.surf.coef), (g_imp.task.weights, g_ref.task.weights),
+                 (g_imp.task.lam, g_ref.task.lam), (g_imp.task.x_ref, g_ref.task.x_ref),
+                 (g_imp.task.v_ref, g_ref.task.v_ref)]:
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.all(np.isfinite(a))
+        # Elementwise, relative to the largest entry of the block (some weights'
+        # entries are ~1e-17 of the others, i.e. zero).
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.max(np.abs(b)))
+
+
+def test_implicit_values_and_constants():
+    """Forward values are the solver's; the warm start gets no gradient."""
+    st, data = _ocp_case("rest")
+    warm = solver.cold_solution(N_OCP)
+    sol, status, _ = solver.solve(st, CFG.mpc, data, warm)
+    sol2, status2, _ = implicit.solve(st, CFG.mpc, data, warm)
+    np.testing.assert_array_equal(np.asarray(sol.U), np.asarray(sol2.U))
+    assert int(status) == int(status2)
+    gw = jax.grad(lambda w: jnp.sum(implicit.solve(st, CFG.mpc, data, w)[0].U))(warm)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(gw))
+
+
+# --------------------------------------------------------------- closed loop vs finite differences
+
+def _fd_check(kind, n_steps=30, horizon=5, h=1e-3, rtol=1e-4):
+    """Central differences in the log-parameters, step h, vs jax.grad of J.
+    The MPC is converged to the SPEC tolerance (1e-9 on the 1e4-scaled cost);
+    h = 1e-3 keeps the truncation error (h^2 J''' ~ 1e-6 relative) below the
+    tolerance and the rounding/solver noise (~1e-13 / 1e-3) far below it."""
+    static = sim.LoopStatic(kind, horizon, CFG)
+    runs = tuning.make_runs([100], CFG, horizon)
+    th0 = tuning.initial_params(CFG, kind)
+    val, g, _ = tuning.batch_value_and_grad_fn(static, n_steps)(th0, runs)
+    f = tuning.batch_cost_fn(static, n_steps)
+    flat, unravel = ravel_pytree(th0)
+    gflat, _ = ravel_pytree(g)
+    assert np.all(np.isfinite(np.asarray(gflat)))
+    fd = np.array([(float(f(unravel(flat + h * e), runs)[0]) - float(f(unravel(flat - h * e), runs)[0])) / (2 * h)
+                   for e in np.eye(flat.size)])
+    assert float(val) == pytest.approx(float(f(th0, runs)[0]), rel=1e-12)
+    return np.asarray(gflat), fd
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["quadratic", "ground_truth"])
+def test_closed_loop_gradient_matches_finite_differences(kind):
+    """Every tuned parameter (log w_1..w_5, log lambda, log mu) on a 30-step
+    loop, to 1e-4 relative (mu has no effect for the ground truth: both 0)."""
+    g, fd = _fd_check(kind)
+    scale = np.max(np.abs(fd))
+    for i in range(g.size):
+        assert abs(g[i] - fd[i]) <= 1e-4 * max(abs(fd[i]), 1e-3 * scale), (i, g[i], fd[i])
+
+
+# --------------------------------------------------------------- Adam
+
+def test_adam_minimises_a_quadratic():
+    target = tuning.TuneParams(jnp.arange(5.0), jnp.asarray(-2.0), jnp.asarray(3.0))
+    loss = lambda th: sum(jnp.sum((a - b) ** 2) for a, b in zip(th, target))  # noqa: E731
+    th = tuning.TuneParams(jnp.zeros(5), jnp.asarray(0.0), jnp.asarray(0.0))
+    state = tuning.adam_init(th)
+    for _ in range(400):
+        th, state = tuning.adam_step(th, jax.grad(loss)(th), state, lr=0.05)
+    assert float(loss(th)) < 1e-4
+    # The first step moves every coordinate by lr (bias-corrected Adam), for a
+    # gradient well above eps = 1e-8.
+    th1, _ = tuning.adam_step(th, jax.tree.map(lambda x: 1e-3 * jnp.ones_like(x), th), tuning.adam_init(th), lr=0.1)
+    np.testing.assert_allclose(np.asarray(th.log_w - th1.log_w), 0.1, rtol=1e-4)
+
+
+# --------------------------------------------------------------- JSON
+
+def _theta():
+    return tuning.TuneParams(jnp.log(jnp.array([20.0, 6.0, 4.0, 30.0, 1.5])), jnp.log(jnp.asarray(2e-9)),
+                             jnp.log(jnp.asarray(0.05)))
+
+
+def test_weights_round_trip(tmp_path):
+    p = tmp_path / "tuned_weights.json"
+    tuning.save_weights(p, _theta(), "rbfn", 20, TaskConfig(), train_seeds=[100, 101])
+    t = tuning.load_weights(p)
+    np.testing.assert_allclose(t.task.weights, [20.0, 6.0, 4.0, 30.0, 1.5], rtol=1e-14)
+    assert t.task.lam == pytest.approx(2e-9, rel=1e-14)
+    assert t.estimator_mu == pytest.approx(0.05, rel=1e-14)
+    assert (t.model, t.horizon, t.meta["train_seeds"]) == ("rbfn", 20, [100, 101])
+    th = tuning.params_from_weights(t, CFG)
+    for a, b in zip(th, _theta()):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    run = tuning.tuned_run(tuning.make_runs([0], CFG, 20), t, CFG)
+    np.testing.assert_allclose(np.asarray(run.task.weights), [20.0, 6.0, 4.0, 30.0, 1.5])
+    assert float(run.est_mu) == pytest.approx(0.05)
+
+
+def _good():
+    return tuning.weights_record(_theta(), "quadratic", 20)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda r: r.pop("weights"),
+    lambda r: r.update(weights=[1.0, 2.0, 3.0]),
+    lambda r: r.update(weights=[1.0, 2.0, "3", 4.0, 5.0]),
+    lambda r: r.update(weights=[1.0, 2.0, -3.0, 4.0, 5.0]),
+    lambda r: r.update(weights=[1.0, 2.0, True, 4.0, 5.0]),
+    lambda r: r.update(lam=-1.0),
+    lambda r: r.update(lam=None),
+    lambda r: r.update(estimator_mu=0.0),
+    lambda r: r.update(model="cubic"),
+    lambda r: r.update(horizon=2.5),
+    lambda r: r.update(horizon=0),
+    lambda r: r.update(format="something else"),
+    lambda r: r.update(version=2),
+    lambda r: r.update(x_ref="0.7"),
+])
+def test_malformed_weights_raise_value_error(tmp_path, edit):
+    rec = _good()
+    edit(rec)
+    p = tmp_path / "w.json"
+    p.write_text(json.dumps(rec))
+    with pytest.raises(ValueError, match="tuned weights"):
+        tuning.load_weights(p)
+
+
+@pytest.mark.parametrize("text", ["", "{", "[1, 2]", "null", '{"weights": NaN}',
+                                  json.dumps(_good()).replace("0.05", "Infinity")])
+def test_non_json_or_wrong_type_raises_value_error(tmp_path, text):
+    p = tmp_path / "w.json"
+    p.write_text(text)
+    with pytest.raises(ValueError, match="tuned weights"):
+        tuning.load_weights(p)
