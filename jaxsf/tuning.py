@@ -146,7 +146,8 @@ class TuneResult(NamedTuple):
 
 
 def tune(static: sim.LoopStatic, runs: sim.RunParams, theta0: TuneParams, iters: int, n_steps: int,
-         lr: float = 0.1, progress: bool = True, callback: Callable | None = None) -> TuneResult:
+         lr: float = 0.1, progress: bool = True, callback: Callable | None = None,
+         max_seconds: float | None = None) -> TuneResult:
     """Adam on the mean training J over the batch ``runs``, ``iters`` updates.
 
     Each iteration evaluates J and its gradient at the current theta (so the
@@ -154,7 +155,8 @@ def tune(static: sim.LoopStatic, runs: sim.RunParams, theta0: TuneParams, iters:
     the best iterate.  The loss Adam sees is J / J(theta0), which leaves the
     steps unchanged (Adam is invariant to a constant scale) but makes eps
     meaningful.  ``progress``: a tqdm bar.  ``callback(record)`` after each
-    evaluation (e.g. to save a partial curve)."""
+    evaluation (e.g. to save a partial curve).  ``max_seconds``: no new
+    iteration starts after this much wall time (the history says how many ran)."""
     vg = batch_value_and_grad_fn(static, n_steps)
     theta, state = theta0, adam_init(theta0)
     history, best, best_J, J0 = [], theta0, math.inf, None
@@ -181,6 +183,8 @@ def tune(static: sim.LoopStatic, runs: sim.RunParams, theta0: TuneParams, iters:
         if bar is not None:
             bar.set_postfix(J=f"{val:.4e}", rel=f"{val / J0:.4f}")
             bar.update(1)
+        if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
+            break
         if it < iters:
             theta, state = adam_step(theta, jax.tree.map(lambda x: x / J0, g), state, lr)
     if bar is not None:

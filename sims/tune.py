@@ -44,6 +44,8 @@ def parse_args(argv=None):
     p.add_argument("--lr", type=float, default=0.1, help="Adam step on the log-parameters")
     p.add_argument("--exact-estimator-grad", action="store_true",
                    help="differentiate through the estimator's warm start too (default for rbfn: cut)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop Adam once this much wall time is spent (the iterations done are recorded)")
     p.add_argument("--out", default="out/tune")
     return p.parse_args(argv)
 
@@ -68,6 +70,12 @@ def plot_curve(history, path, title):
     plt.close(fig)
 
 
+def _device_peak() -> str:
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return "" if peak is None else f", peak device memory {peak / 2**20:.0f} MiB"
+
+
 def main(argv=None):
     a = parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
@@ -88,16 +96,18 @@ def main(argv=None):
 
     hist = []
     res = tuning.tune(static, runs, theta0, a.iters, a.steps, lr=a.lr,
-                      callback=lambda r: (hist.append(r), save_log(hist)))
+                      callback=lambda r: (hist.append(r), save_log(hist)),
+                      max_seconds=None if a.max_minutes is None else 60.0 * a.max_minutes)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     first = res.history[0]["seconds"]
     rest = [h["seconds"] for h in res.history[1:]]
     print(f"tuning wall time {res.wall_s:.1f} s (first iteration incl. compile {first:.1f} s, "
-          f"then {np.mean(rest) if rest else float('nan'):.1f} s per iteration); peak RSS {rss:.0f} MiB")
+          f"then {np.mean(rest) if rest else float('nan'):.1f} s per iteration), {len(res.history)} gradient "
+          f"evaluations; peak host RSS {rss:.0f} MiB{_device_peak()}")
     J_hist = [h["J"] for h in res.history]
     best_it = int(np.argmin(J_hist))
     rec = tuning.save_weights(os.path.join(a.out, "tuned_weights.json"), res.theta, a.model, a.horizon,
-                              cfg.task, train_seeds=list(a.seeds), train_steps=a.steps, iterations=a.iters,
+                              cfg.task, train_seeds=list(a.seeds), train_steps=a.steps, iterations=len(res.history) - 1,
                               lr=a.lr, best_iteration=best_it, train_J_initial=J_hist[0],
                               train_J_best=J_hist[best_it], wall_s=res.wall_s,
                               device=jax.devices()[0].device_kind, detach_estimate=detach)
