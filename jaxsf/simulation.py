@@ -60,9 +60,11 @@ class RunParams(NamedTuple):
     horizon: () int, active horizon (<= LoopStatic.horizon);
     key: PRNG key for sensor noise; plant: plant parameters (None for the
     double integrator); sensor: sensor parameters (None for the exact sensor,
-    the run's surface index in the scene for an mjx-ray sensor); est_mu:
-    optional () estimator regularisation mu replacing cfg.estimator's
-    mu_quad / mu_rbf (traced, so it can be tuned).
+    the run's surface index in the scene for an mjx-ray sensor);
+    faults: sensor faults (jaxsf.faults.FaultParams; None: no faults, and
+    the loop is the fault-free program); est_mu: optional () estimator
+    regularisation mu replacing cfg.estimator's mu_quad / mu_rbf (traced,
+    so it can be tuned).
     """
 
     spline: BSpline
@@ -72,6 +74,7 @@ class RunParams(NamedTuple):
     key: jnp.ndarray
     plant: object = None
     sensor: object = None
+    faults: object = None
     est_mu: object = None
 
 
@@ -101,6 +104,8 @@ class StepLog(NamedTuple):
     est_iterations: jnp.ndarray  # ()
     n_valid: jnp.ndarray  # () valid laser points this step
     tau_peak: jnp.ndarray = None  # (6,) peak |joint torque| in the step [N m], NaN without a torque model
+    fault: jnp.ndarray = None  # () int32 jaxsf.faults.FAULT_* bits injected into this step's scan (0: none)
+    n_gated: jnp.ndarray = None  # () int32 scan points the estimator's outlier gate rejected
 
 
 def _scan(static: LoopStatic, run: RunParams, x, key):
@@ -115,13 +120,22 @@ def _scan(static: LoopStatic, run: RunParams, x, key):
                        key if noisy else None)
 
 
+def _faulty_scan(static: LoopStatic, run: RunParams, x, key, k):
+    """_scan with ``run.faults`` applied at step ``k``: (Scan, () int32 FAULT_* bits)."""
+    if run.faults is None:
+        return _scan(static, run, x, key), jnp.int32(0)
+    from jaxsf import faults
+
+    return faults.faulty_scan(static, run, x, key, k, _scan)
+
+
 def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     """Start state (SPEC): at rest on the true surface by IK, the buffer filled
     with the first scan repeated, the first estimate, a cold MPC start."""
     cfg = static.cfg
     x0, ik_res = tasks.start_state(run.spline, run.frame, cfg)
     key, sk = jax.random.split(run.key)
-    sc = _scan(static, run, x0, sk)
+    sc, _ = _faulty_scan(static, run, x0, sk, jnp.asarray(0))
     gt = run.spline if static.kind == "ground_truth" else None
     est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt, mu=run.est_mu,
                                     fixed_iter=static.differentiable)
@@ -134,7 +148,7 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
     cfg = static.cfg
     st = static.ocp
     key, sk = jax.random.split(s.key)
-    sc = _scan(static, run, s.x, sk)
+    sc, fault = _faulty_scan(static, run, s.x, sk, s.k)
     # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
     prev = s.est
     if static.differentiable and static.detach_estimate:
@@ -155,9 +169,14 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
     sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
     ev = tasks.task_params(cfg.task)
     e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
+    if run.faults is not None:  # a surface step is part of the true surface
+        from jaxsf import faults
+
+        e = faults.true_errors(run.faults, e, x_next, run.frame, cfg)
     cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
     log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
-                  est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate))
+                  est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate),
+                  fault, est.n_gated)
     return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual, pstate), log
 
 
@@ -176,10 +195,11 @@ def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):
 
 
 def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizon: int, seed: int = 0,
-             task: tasks.TaskParams | None = None, plant=None, sensor=None) -> RunParams:
-    """RunParams for one run with the configuration's task parameters."""
+             task: tasks.TaskParams | None = None, plant=None, sensor=None, faults=None) -> RunParams:
+    """RunParams for one run with the configuration's task parameters
+    (``faults``: a jaxsf.faults.FaultParams, or None for none)."""
     return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,
-                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor)
+                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor, faults)
 
 
 class RunSummary(NamedTuple):
@@ -195,6 +215,7 @@ class RunSummary(NamedTuple):
     mean_iterations: jnp.ndarray  # ()
     max_iterations: jnp.ndarray  # ()
     max_kkt: jnp.ndarray  # ()
+    peak_torque: jnp.ndarray  # (6,) peak |joint torque| over the run [N m] (NaN without a torque model)
 
 
 def summarize(log: StepLog) -> RunSummary:
@@ -211,4 +232,5 @@ def summarize(log: StepLog) -> RunSummary:
         mean_iterations=jnp.mean(log.mpc_iterations.astype(jnp.float64)),
         max_iterations=jnp.max(log.mpc_iterations),
         max_kkt=jnp.max(log.mpc_kkt),
+        peak_torque=(jnp.full(6, jnp.nan) if log.tau_peak is None else jnp.max(log.tau_peak, axis=0)),
     )

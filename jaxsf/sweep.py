@@ -58,9 +58,25 @@ class Group(NamedTuple):
     keys: Tuple[RunKey, ...]
 
 
+SENSORS = ("exact", "mjx_ray")
+
+
+def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
+    """The LoopStatic sensor name: "exact", or a registered MJX ray scene that
+    holds one mesh per surface seed of the sweep (built on first use)."""
+    if sensor not in SENSORS:
+        raise ValueError(f"sensor must be one of {SENSORS}, got {sensor!r}")
+    if sensor == "exact":
+        return "exact"
+    from jaxsf import mjx_sensor  # lazy: MJX only when asked for
+
+    return mjx_sensor.register_scene(mjx_sensor.ray_scene([make_bspline(s, cfg.surface) for s in sweep.seeds]))
+
+
 def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant: str = "double_integrator",
-         exclude: Sequence[RunKey] = ()) -> List[Group]:
-    """Split the sweep into batches ("pad": one per model; "group": one per model and horizon)."""
+         exclude: Sequence[RunKey] = (), sensor: str = "exact") -> List[Group]:
+    """Split the sweep into batches ("pad": one per model; "group": one per model and horizon).
+    ``sensor``: "exact" or a name from :func:`sensor_name`."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     skip = set(exclude)
@@ -78,7 +94,8 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant
                 buckets.setdefault(k.horizon, []).append(k)
         for n_pad, ks in sorted(buckets.items()):
             est = dataclasses.replace(cfg.estimator, model=model)
-            groups.append(Group(sim.LoopStatic(model, n_pad, cfg.replace(estimator=est), plant), tuple(ks)))
+            groups.append(Group(sim.LoopStatic(model, n_pad, cfg.replace(estimator=est), plant, sensor),
+                                tuple(ks)))
     return groups
 
 
@@ -86,11 +103,18 @@ def _n_devices() -> int:
     return len(jax.devices())
 
 
-def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None) -> sim.RunParams:
+def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
+               seeds: Sequence[int] | None = None) -> sim.RunParams:
     """Stacked RunParams of a group, padded (by repeating the last run) to a
-    multiple of the device count so the batch splits evenly."""
+    multiple of the device count so the batch splits evenly.  With an MJX ray
+    sensor each run gets the index of its surface in ``seeds`` (the scene's
+    order)."""
     frame = surface_frame(cfg.surface)
-    runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed)
+    ray = group.static.sensor != "exact"
+    if ray and seeds is None:
+        raise ValueError("build_runs needs the scene's seeds for an mjx_ray sensor")
+    runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
+                         sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None)
             for k in group.keys]
     mult = n_pad_to or _n_devices()
     while len(runs) % mult:
@@ -168,7 +192,7 @@ def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> st
 
 
 SUMMARY_FIELDS = ("J", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",
-                  "mean_iterations", "max_iterations", "max_kkt")
+                  "mean_iterations", "max_iterations", "max_kkt", "peak_torque")
 
 
 def run_record(key: RunKey, summary: sim.RunSummary, fingerprint: str, extra: Dict | None = None) -> Dict:
@@ -182,20 +206,51 @@ def run_record(key: RunKey, summary: sim.RunSummary, fingerprint: str, extra: Di
     return rec
 
 
+def _number(v) -> bool:
+    """A JSON number (int or float, not bool); NaN/inf allowed (a poisoned run's metrics)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
 def validate_record(rec) -> Dict:
-    """Check a loaded run record; raise ValueError naming what is wrong."""
+    """Check a loaded run record; raise ValueError naming what is wrong.
+
+    Every field must have the type run_record writes: seed, horizon,
+    fallbacks, max_iterations and the status counts non-negative integers,
+    model one of the model kinds, fingerprint a string, J a finite
+    non-negative number, the other metrics numbers (NaN/inf allowed)."""
+    from jaxsf.config import MODEL_KINDS
+
     if not isinstance(rec, dict):
         raise ValueError(f"run record must be a JSON object, got {type(rec).__name__}")
     for f in ("seed", "model", "horizon", "fingerprint") + SUMMARY_FIELDS:
         if f not in rec:
             raise ValueError(f"run record lacks field {f!r}")
     j = rec["J"]
-    if not isinstance(j, (int, float)) or isinstance(j, bool) or not np.isfinite(j) or j < 0:
+    try:
+        j_ok = _number(j) and np.isfinite(float(j)) and j >= 0
+    except OverflowError:  # an integer beyond the float range
+        j_ok = False
+    if not j_ok:
         raise ValueError(f"run record field 'J' must be a finite non-negative number, got {j!r}")
-    if not isinstance(rec["rms_e"], list) or len(rec["rms_e"]) != 5:
+    if not isinstance(rec["rms_e"], list) or len(rec["rms_e"]) != 5 or not all(map(_number, rec["rms_e"])):
         raise ValueError("run record field 'rms_e' must be a list of 5 numbers")
-    if not isinstance(rec["status_counts"], list) or len(rec["status_counts"]) != 4:
+    if not isinstance(rec["status_counts"], list) or len(rec["status_counts"]) != 4 or not all(
+            map(_count, rec["status_counts"])):
         raise ValueError("run record field 'status_counts' must be a list of 4 integers")
+    for f in ("seed", "horizon", "fallbacks", "max_iterations"):
+        if not _count(rec[f]):
+            raise ValueError(f"run record field {f!r} must be a non-negative integer, got {rec[f]!r}")
+    for f in ("max_abs_u", "max_abs_qd", "max_abs_q", "mean_iterations", "max_kkt"):
+        if not _number(rec[f]):
+            raise ValueError(f"run record field {f!r} must be a number, got {rec[f]!r}")
+    if not isinstance(rec["model"], str) or rec["model"] not in MODEL_KINDS:
+        raise ValueError(f"run record field 'model' must be one of {MODEL_KINDS}, got {rec['model']!r}")
+    if not isinstance(rec["fingerprint"], str):
+        raise ValueError(f"run record field 'fingerprint' must be a string, got {rec['fingerprint']!r}")
     return rec
 
 
@@ -223,8 +278,8 @@ class RunStore:
         try:
             with open(p, "rb") as f:
                 rec = validate_record(json.loads(f.read().decode()))
-        except (ValueError, UnicodeDecodeError, OSError) as exc:
-            self.problems.append(f"{p}: {exc}; recomputing")
+        except (ValueError, UnicodeDecodeError, OSError, RecursionError) as exc:  # RecursionError: deep nesting
+            self.problems.append(f"{p}: {type(exc).__name__}: {str(exc)[:200]}; recomputing")
             return None
         if rec["fingerprint"] != self.fingerprint:
             self.problems.append(f"{p}: from another configuration; recomputing")
@@ -238,7 +293,7 @@ class RunStore:
         atomic_write_json(self.path(key), rec)
 
     def save_trace(self, key: RunKey, log) -> None:
-        buf = _npz_bytes({f: np.asarray(getattr(log, f)) for f in log._fields})
+        buf = _npz_bytes({f: np.asarray(getattr(log, f)) for f in log._fields if getattr(log, f) is not None})
         atomic_write_bytes(os.path.join(self.dir, key.name + ".npz"), buf)
 
     def load_trace(self, key: RunKey):
@@ -247,7 +302,7 @@ class RunStore:
             return None
         try:
             with np.load(p, allow_pickle=False) as z:
-                return sim.StepLog(**{f: z[f] for f in sim.StepLog._fields})
+                return sim.StepLog(**{f: (z[f] if f in z.files else None) for f in sim.StepLog._fields})
         except Exception as exc:  # noqa: BLE001  (a corrupt file is reported, never used)
             self.problems.append(f"{p}: {exc}; ignored")
             return None
@@ -283,10 +338,13 @@ def load_checkpoint(path: str, fingerprint: str, like):
         return 0, None, f"{path}: unreadable checkpoint ({exc}); starting over"
     if meta.get("fingerprint") != fingerprint:
         return 0, None, f"{path}: checkpoint from another configuration; starting over"
+    steps = meta.get("steps_done")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+        return 0, None, f"{path}: checkpoint metadata steps_done={steps!r} is not a step count; starting over"
     like_leaves, treedef = jax.tree.flatten(like)
     if len(leaves) != len(like_leaves) or any(a.shape != np.shape(b) for a, b in zip(leaves, like_leaves)):
         return 0, None, f"{path}: checkpoint does not match this sweep; starting over"
-    return int(meta["steps_done"]), jax.tree.unflatten(treedef, [jnp.asarray(a) for a in leaves]), None
+    return steps, jax.tree.unflatten(treedef, [jnp.asarray(a) for a in leaves]), None
 
 
 # --------------------------------------------------------------------------
@@ -307,7 +365,7 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
 
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
-              save_traces: bool = True, max_chunks: int | None = None) -> SweepResult:
+              save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact") -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -328,7 +386,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     chunk = min(chunk_steps, n_steps)
     while n_steps % chunk:
         chunk -= 1
-    fp = config_fingerprint(cfg, plant)
+    fp = config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor)
     store = RunStore(out_dir, fp)
     keys = all_keys(sweep)
     done = {}
@@ -336,12 +394,13 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         rec = store.load(k)
         if rec is not None:
             done[k] = rec
-    groups = plan(sweep, cfg, strategy, plant, exclude=list(done))
+    groups = plan(sweep, cfg, strategy, plant, exclude=list(done), sensor=sensor_name(sensor, sweep, cfg)) \
+        if len(done) < len(keys) else []
     t0 = time.perf_counter()
     compile_s = 0.0
     computed = 0
     if groups:
-        runs = tuple(build_runs(g, cfg) for g in groups)
+        runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
         init_fn = make_init(tuple(groups))
         adv_fn = make_advance(tuple(groups), chunk)
         ck_path = os.path.join(out_dir, "checkpoint.npz")
@@ -352,7 +411,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         logs = None
         steps_done = 0
         meta = peek_checkpoint(ck_path)
-        if meta is not None and meta.get("fingerprint") == ck_fp and 0 < meta.get("steps_done", 0) < n_steps:
+        sd = meta.get("steps_done") if meta else None
+        if meta and meta.get("fingerprint") == ck_fp and type(sd) is int and 0 < sd < n_steps:
             steps_done, tree, msg = _load_full_checkpoint(ck_path, ck_fp, states, adv_fn, runs,
                                                           int(meta["steps_done"]))
             if tree is not None:
@@ -404,9 +464,10 @@ def peek_checkpoint(path: str):
         return None
     try:
         with np.load(path, allow_pickle=False) as z:
-            return json.loads(bytes(z["meta"]).decode())
+            meta = json.loads(bytes(z["meta"]).decode())
     except Exception:  # noqa: BLE001
         return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 def _load_full_checkpoint(path, fp, states, adv_fn, runs, steps_done):

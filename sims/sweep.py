@@ -36,7 +36,10 @@ def _parse(argv):
     p.add_argument("--strategy", default="pad", choices=("pad", "group"),
                    help="pad: one batch per model, horizons padded (default); group: one per model and horizon")
     p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
-    p.add_argument("--plant", default="double-integrator", help="plant (double-integrator; MJX plants if installed)")
+    p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
+                   help="plant (default: the paper's double integrator)")
+    p.add_argument("--sensor", default="exact", choices=("exact", "mjx-ray"),
+                   help="laser: exact B-spline intersection (default) or mjx.ray against surface meshes")
     p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
     p.add_argument("--bench", default=None, help="timing JSON of sims.bench_mpc for Fig. 6 and claim 5")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
@@ -94,8 +97,9 @@ def one_sweep(args, cfg, sweep, out):
     print(f"sweep: {len(sweep.seeds)} surfaces x {len(sweep.models)} models x {len(sweep.horizons)} horizons = "
           f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
+    sensor = _plant_name(args.sensor)
     res = run_sweep(sweep, cfg, out, strategy=args.strategy, chunk_steps=args.chunk, plant=plant,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, sensor=sensor)
     for p in res.problems:
         print("note:", p)
     records = res.records
@@ -111,7 +115,7 @@ def one_sweep(args, cfg, sweep, out):
     atomic_write_json(os.path.join(out, "claims.json"), rows)
     report.fig5(records, os.path.join(out, "fig5.png"))
     report.fig6(timing, os.path.join(out, "fig6.png"))
-    store = RunStore(out, config_fingerprint(cfg, plant))
+    store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
     first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
     key = first
     if args.trace:

@@ -114,7 +114,7 @@ def test_validate_record_rejects_garbage():
         sw.validate_record({"seed": 0})
     good = {"seed": 0, "model": "rbfn", "horizon": 1, "fingerprint": "x", "J": 1.0, "rms_e": [0.0] * 5,
             "max_abs_u": 0.0, "max_abs_qd": 0.0, "max_abs_q": 0.0, "status_counts": [1, 0, 0, 0], "fallbacks": 0,
-            "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0}
+            "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0, "peak_torque": [0.0] * 6}
     assert sw.validate_record(dict(good)) == good
     for bad in ({"J": float("nan")}, {"J": -1.0}, {"J": True}, {"rms_e": [0.0]}, {"status_counts": "x"}):
         with pytest.raises(ValueError):
