@@ -38,7 +38,7 @@ def one_device(tmp_path_factory):
     return _run(1, tmp_path_factory.mktemp("one"))
 
 
-@pytest.mark.parametrize("n_dev", [2, 4])
+@pytest.mark.parametrize("n_dev", [2, pytest.param(4, marks=pytest.mark.slow)])
 def test_sharded_sweep_identical_to_one_device(tmp_path, n_dev, one_device):
     one = one_device
     many = _run(n_dev, tmp_path / "many")
