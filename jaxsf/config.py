@@ -226,6 +226,13 @@ class EstimatorConfig:
     # scan and keep the lower cost (escapes local minima the warm start gets
     # trapped in as the buffer moves); see jaxsf.estimation.
     rbfn_restart: bool = True
+    # Outlier gate (jaxsf.estimation.gate_scan): a new point whose residual
+    # against the current estimate exceeds max(gate_k * robust scale,
+    # gate_floor) is not entered into the buffer, unless every point of its
+    # scan disagrees (then the surface moved).  Off by default: eq. 6 as in SPEC.
+    outlier_gate: bool = False
+    gate_k: float = 4.0  # multiples of 1.4826 * MAD of the buffer residuals
+    gate_floor: float = 0.005  # m, smallest gate half-width
 
     def __post_init__(self):
         if self.model not in MODEL_KINDS:
@@ -244,6 +251,10 @@ class EstimatorConfig:
         _positive("centre_margin", self.centre_margin, strict=False, upper=10.0)
         if not isinstance(self.rbfn_restart, bool):
             raise ValueError(f"rbfn_restart must be a bool, got {self.rbfn_restart!r}")
+        if not isinstance(self.outlier_gate, bool):
+            raise ValueError(f"outlier_gate must be a bool, got {self.outlier_gate!r}")
+        _positive("gate_k", self.gate_k, upper=1e6)
+        _positive("gate_floor", self.gate_floor, strict=False, upper=10.0)
 
 
 @dataclass(frozen=True)

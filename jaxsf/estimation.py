@@ -96,6 +96,9 @@ class EstimatorState(NamedTuple):
         trials, accepted or not; quadratic: 1; otherwise 0).
     cost: () float, the eq. 6 objective at ``params`` over ``buffer``
         (sum of squares, no factor 1/2; 0 for the ground truth) [m^2].
+    n_gated: () int32, points of the last scan the outlier gate kept out of
+        the buffer (0 with ``cfg.outlier_gate`` off); set by
+        :func:`estimator_init` / :func:`estimator_step`.
     """
 
     params: object
@@ -103,6 +106,7 @@ class EstimatorState(NamedTuple):
     status: jnp.ndarray
     iterations: jnp.ndarray
     cost: jnp.ndarray
+    n_gated: jnp.ndarray = None
 
 
 class FitResult(NamedTuple):
@@ -428,7 +432,7 @@ def _update(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig, 
         finite = finite & jnp.isfinite(fit.cost)
         params = jax.tree.map(lambda new, old: jnp.where(finite, new, old), fit.params, state.params)
         return EstimatorState(params, buffer, jnp.where(finite, fit.status, STATUS_NONFINITE).astype(jnp.int32),
-                              fit.iterations, jnp.where(finite, fit.cost, state.cost))
+                              fit.iterations, jnp.where(finite, fit.cost, state.cost), state.n_gated)
 
     def keep(_):
         return state._replace(status=jnp.int32(STATUS_EMPTY_SCAN), iterations=jnp.int32(0))
@@ -454,12 +458,12 @@ def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig
     if kind == "ground_truth":
         if params is None:
             raise ValueError("estimator_init('ground_truth', ...) needs params (the true surface)")
-        return EstimatorState(params, buffer, jnp.int32(STATUS_GROUND_TRUTH), i0, zero)
+        return EstimatorState(params, buffer, jnp.int32(STATUS_GROUND_TRUTH), i0, zero, i0)
     p0 = QuadraticParams(jnp.zeros(6)) if kind == "quadratic" else rbfn_initial(scan, cfg)
     if mu is None:
         mu = cfg.mu_quad if kind == "quadratic" else cfg.mu_rbf
     cost0 = quadratic_cost(p0, buffer, mu) if kind == "quadratic" else rbfn_cost(p0, buffer, mu)
-    state = EstimatorState(p0, buffer, jnp.int32(STATUS_EMPTY_SCAN), i0, cost0)
+    state = EstimatorState(p0, buffer, jnp.int32(STATUS_EMPTY_SCAN), i0, cost0, i0)
     return _update(kind, state, scan, cfg, buffer, mu, fixed_iter)
 
 
@@ -472,10 +476,62 @@ def estimator_step(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorC
     shapes in and out, so it composes with lax.scan and vmap.  ``mu`` and
     ``fixed_iter``: as for :func:`estimator_init`."""
     models.check_kind(kind)
+    n_gated = jnp.int32(0)
+    if cfg.outlier_gate and kind != "ground_truth":
+        scan, n_gated = gate_scan(kind, state, scan, cfg)
+    state = state._replace(n_gated=n_gated)
     buffer = push(state.buffer, scan)
     if kind == "ground_truth":
         return state._replace(buffer=buffer, status=jnp.int32(STATUS_GROUND_TRUTH), iterations=jnp.int32(0))
     return _update(kind, state, scan, cfg, buffer, mu, fixed_iter)
+
+
+GATE_MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian residuals
+
+
+def gate_scan(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig):
+    """Outlier gate on a new scan, before it enters the buffer: (scan with the
+    rejected points marked invalid, () int32 number rejected).
+
+    A valid point j is an outlier candidate when its residual against the
+    current estimate, |s_theta(x_j, y_j) - z_j|, exceeds (or is NaN against)
+
+        tau = max(cfg.gate_k * 1.4826 * MAD, cfg.gate_floor),
+
+    MAD the median absolute residual of the current estimate on the valid
+    buffer points (a robust scale of what the model already explains: sensor
+    noise plus model error; 50 % breakdown).  The candidates are rejected
+    unless *every* valid point of the scan is one: when the whole laser line
+    disagrees with the estimate, the surface (a step across the line) or the
+    estimate (stale after a dropout) has changed, and gating would lock the
+    estimator onto the old surface, so the whole scan is accepted.  Independent
+    outliers are rejected unless all beams of a scan are outliers at once
+    (probability p^5 for outlier rate p with 5 beams).  Measured on the path
+    of surface 0 with 10 % outliers of +-5 cm: a "reject only a minority" rule
+    let the 3-of-5 scans through (probability ~1 % per scan) and each spoiled
+    the RBFN estimate for 20 steps.  The cost of the strict rule: an edge
+    that crosses the line obliquely is gated on the beams beyond it until the
+    whole line is past it, and one running along the path stays gated.
+
+    Why a gate and not a robust loss in the fit (Huber/IRLS): the gate costs
+    one model evaluation on the buffer and no extra solve (IRLS would repeat
+    the QR / LM, twice the estimator time per reweighting), and a rejected
+    point never enters the buffer, so a 5 cm outlier has zero influence for
+    its 20 steps in the buffer (Huber would still give it weight c tau/|r|).
+    """
+    pts, ok = clean_points(scan.points, scan.valid)
+    bpts, bok = clean_points(state.buffer.points, state.buffer.valid)
+    h = jax.vmap(lambda x, y: models.height(kind, state.params, x, y))
+    r_new = jnp.abs(h(pts[:, 0], pts[:, 1]) - pts[:, 2])
+    r_buf = jnp.abs(h(bpts[:, 0], bpts[:, 1]) - bpts[:, 2])
+    mad = jnp.nanmedian(jnp.where(bok, r_buf, jnp.nan))  # NaN when the buffer is empty
+    scale = jnp.where(jnp.isfinite(mad), GATE_MAD_SCALE * mad, 0.0)
+    tau = jnp.maximum(cfg.gate_k * scale, cfg.gate_floor)
+    cand = ok & ~(r_new <= tau)  # a NaN residual is a candidate
+    n_ok, n_cand = jnp.sum(ok), jnp.sum(cand)
+    reject = cand & (n_cand < n_ok)
+    keep = ok & ~reject
+    return Scan(jnp.where(keep[:, None], pts, 0.0), keep, scan.ranges), jnp.sum(reject).astype(jnp.int32)
 
 
 # ---------------------------------------------------------------- scan sequences (tests, figures, benchmarks)

@@ -32,15 +32,20 @@ class Scan(NamedTuple):
     ranges: jnp.ndarray  # (n_beams,) distance along the beam [m], laser_range where invalid
 
 
-def intersect_beam(origin_s, direction_s, kind: str, surf_params, max_range: float):
+def intersect_beam(origin_s, direction_s, kind: str, surf_params, max_range: float, height_fn=None):
     """Range t (scalar) and validity of one beam against a surface model.
 
     origin_s, direction_s: (3,) in surface-frame coordinates (direction unit).
+    ``height_fn(x, y)``: optional surface replacing ``models.height(kind,
+    surf_params, .)`` (e.g. the stepped surface of :mod:`jaxsf.faults`); the
+    safeguarded bracket/bisection also handles a discontinuous surface.
     """
+    if height_fn is None:
+        height_fn = lambda x, y: models.height(kind, surf_params, x, y)  # noqa: E731
 
     def g(t):
         p = origin_s + t * direction_s
-        return p[2] - models.height(kind, surf_params, p[0], p[1])
+        return p[2] - height_fn(p[0], p[1])
 
     ts = jnp.linspace(0.0, max_range, N_BRACKET)
     gs = jax.vmap(g)(ts)
@@ -65,16 +70,17 @@ def intersect_beam(origin_s, direction_s, kind: str, surf_params, max_range: flo
 
 
 def scan(q, kind: str, surf_params, frame: SurfaceFrame, robot: RobotConfig = RobotConfig(),
-         tool: ToolConfig = ToolConfig(), key=None) -> Scan:
+         tool: ToolConfig = ToolConfig(), key=None, height_fn=None) -> Scan:
     """One laser scan at joint angles ``q`` (6,) against a surface model.
 
     ``key``: optional PRNG key; with ``tool.noise_sigma > 0`` Gaussian noise of
-    that sigma [m] is added to each valid range.
+    that sigma [m] is added to each valid range.  ``height_fn``: see
+    :func:`intersect_beam`.
     """
     o_w, d_w = kinematics.laser_beams(q, robot, tool)
     o_s = jax.vmap(frame.to_surface_point)(o_w)
     d_s = frame.to_surface_vector(d_w)
-    t, valid = jax.vmap(lambda o: intersect_beam(o, d_s, kind, surf_params, tool.laser_range))(o_s)
+    t, valid = jax.vmap(lambda o: intersect_beam(o, d_s, kind, surf_params, tool.laser_range, height_fn))(o_s)
     if key is not None and tool.noise_sigma > 0.0:
         t = jnp.where(valid, t + tool.noise_sigma * jax.random.normal(key, t.shape), t)
     pts = o_s + t[:, None] * d_s[None, :]
