@@ -4,9 +4,9 @@ executes headless top to bottom with its small parameters.
 
 The execution test runs the notebook in a fresh kernel with nbclient
 (``JAXSF_NOTEBOOK_SMALL=1``, no stored sweep, no compilation cache); it
-compiles a closed loop, a sweep and a tuning run, several minutes on a quiet
-CPU, so it is marked slow.  It is skipped when nbclient/ipykernel (the
-``notebook`` extra) are not installed.
+compiles a closed loop and a tuning run, a few minutes on a quiet CPU; CI
+runs it (the test extra carries nbclient, nbformat and ipykernel).  It is
+skipped when those are not installed.
 """
 from __future__ import annotations
 
@@ -43,7 +43,6 @@ def test_parameters_first_and_every_cell_explained():
             assert "".join(cells[i - 1]["source"]).strip()
 
 
-@pytest.mark.slow
 def test_notebook_executes(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat", reason="needs the notebook extra: pip install -e '.[notebook]'")
     nbclient = pytest.importorskip("nbclient", reason="needs the notebook extra: pip install -e '.[notebook]'")
