@@ -302,7 +302,10 @@ def _lm_iteration(st: _LM, evaluate, lo, hi) -> _LM:
     theta_t = jnp.clip(st.theta + delta, lo, hi)
     s = theta_t - st.theta
     c_t, g_t, H_t = evaluate(theta_t)
-    accept = c_t < st.cost
+    # Accept a decrease beyond rounding only: near convergence the change is
+    # round-off noise, and a bare "<" would accept or reject on that noise (a
+    # batched and a single run would then take different paths).
+    accept = c_t < st.cost * (1.0 - 8.0 * jnp.finfo(st.cost.dtype).eps)
     pred = -(2.0 * st.grad @ s + s @ st.hess @ s)  # decrease of the Gauss-Newton model
     rho = (st.cost - c_t) / jnp.where(pred > 0.0, pred, jnp.inf)
     lam_acc = st.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
@@ -417,7 +420,10 @@ def _fit(kind: str, params, buffer: Buffer, scan: Scan, cfg: EstimatorConfig, mu
     # than vmapping the pair (batched LAPACK calls and a select-driven loop).
     warm = rbfn_fit(params, buffer, cfg, mu=mu, fixed_iter=fixed_iter)
     cold = rbfn_fit(rbfn_initial(scan, cfg), buffer, cfg, mu=mu, fixed_iter=fixed_iter)
-    take_cold = cold.cost < warm.cost  # False for NaN
+    # A relative margin: when both reach the same minimum their costs tie to
+    # rounding, and a bare "<" would pick either on round-off noise (a batch and
+    # a single run would then follow different estimates).
+    take_cold = cold.cost < warm.cost * (1.0 - 1e-6)  # False for NaN
     return jax.tree.map(lambda c, w: jnp.where(take_cold, c, w), cold, warm)
 
 
