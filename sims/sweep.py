@@ -166,8 +166,20 @@ def roughness_table(per_amp):
     return "\n".join(lines)
 
 
+def _enable_compile_cache():
+    """Persistent XLA compilation cache (JAXSF_JAX_CACHE_DIR, default
+    ~/.cache/jaxsf/jax; empty disables): a resumed sweep skips the compile."""
+    d = os.environ.get("JAXSF_JAX_CACHE_DIR", os.path.expanduser("~/.cache/jaxsf/jax"))
+    if d:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None):
     args = _parse(sys.argv[1:] if argv is None else argv)
+    _enable_compile_cache()
     try:
         if args.roughness:
             per_amp = []
