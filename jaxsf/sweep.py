@@ -201,6 +201,8 @@ def run_record(key: RunKey, summary: sim.RunSummary, fingerprint: str, extra: Di
     for f in SUMMARY_FIELDS:
         v = np.asarray(getattr(summary, f))
         rec[f] = v.tolist() if v.ndim else v.item()
+    # No torque model: null, not NaN (NaN is not JSON and NaN != NaN).
+    rec["peak_torque"] = [None if not np.isfinite(t) else t for t in rec["peak_torque"]]
     if extra:
         rec.update(extra)
     return rec
