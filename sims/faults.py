@@ -209,7 +209,8 @@ def main(argv=None):
         print(f"{label}: {len(cases) * len(args.seeds)} runs x {args.steps} steps in "
               f"{time.perf_counter() - t:.0f} s (compilation included)", flush=True)
         rows += table_rows(label, logs, cases, tuple(args.seeds), args.steps, cfg)
-    atomic_write_bytes(os.path.join(args.out, "faults.csv"), csv_text(rows).encode())
+        # Written after each configuration: a long report keeps what it has finished.
+        atomic_write_bytes(os.path.join(args.out, "faults.csv"), csv_text(rows).encode())
     figure(rows, os.path.join(args.out, "faults.png"))
     print(f"model {args.model}, N = {args.horizon}, surfaces {list(args.seeds)}, {args.steps} steps")
     print(text_table(rows))
