@@ -223,7 +223,8 @@ def validate_record(rec) -> Dict:
     Every field must have the type run_record writes: seed, horizon,
     fallbacks, max_iterations and the status counts non-negative integers,
     model one of the model kinds, fingerprint a string, J a finite
-    non-negative number, the other metrics numbers (NaN/inf allowed)."""
+    non-negative number, peak_torque 6 numbers or nulls, the other metrics
+    numbers (NaN/inf allowed)."""
     from jaxsf.config import MODEL_KINDS
 
     if not isinstance(rec, dict):
@@ -240,6 +241,9 @@ def validate_record(rec) -> Dict:
         raise ValueError(f"run record field 'J' must be a finite non-negative number, got {j!r}")
     if not isinstance(rec["rms_e"], list) or len(rec["rms_e"]) != 5 or not all(map(_number, rec["rms_e"])):
         raise ValueError("run record field 'rms_e' must be a list of 5 numbers")
+    pt = rec["peak_torque"]
+    if not isinstance(pt, list) or len(pt) != 6 or not all(v is None or _number(v) for v in pt):
+        raise ValueError("run record field 'peak_torque' must be a list of 6 numbers or nulls (no torque model)")
     if not isinstance(rec["status_counts"], list) or len(rec["status_counts"]) != 4 or not all(
             map(_count, rec["status_counts"])):
         raise ValueError("run record field 'status_counts' must be a list of 4 integers")

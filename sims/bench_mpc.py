@@ -24,7 +24,9 @@
    closed-loop J, per-solve latency, how many steps hit the budget.
 3. **Batched throughput.**  Solves per second of one ``jit(vmap(solve))``
    call on ``--batch`` OCPs (states, estimates and warm starts recycled from
-   the ``--batch-horizon`` loop of the first model).
+   the ``--batch-horizon`` loop of each of ``--batch-models``, default the
+   first model).  ``--batch-only`` skips 1 and 2 and needs no casadi, so it
+   runs on the GPU machine.
 
 XLA runs single-threaded (set below, before jax is imported), as FATROP is.
 The machine and the load average (the CPU may be shared) are printed.
@@ -48,7 +50,6 @@ import numpy as np  # noqa: E402
 import jaxsf  # noqa: E402,F401  (float64)
 from jaxsf import solver, surfaces  # noqa: E402
 from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig  # noqa: E402
-from jaxsf.reference import casadi_ocp as ref  # noqa: E402
 from jaxsf.simulation import LoopStatic, make_run  # noqa: E402
 from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack  # noqa: E402
 
@@ -84,8 +85,16 @@ def _ref_warm(rec):
     return np.vstack([x0, np.asarray(rec.warm.X)]), np.asarray(rec.warm.U)
 
 
+def _ref():
+    """The CasADi reference, imported only where FATROP runs (``--batch-only`` needs no casadi)."""
+    from jaxsf.reference import casadi_ocp
+
+    return casadi_ocp
+
+
 def fatrop_at(ocp, recs, k: int, frame, task, repeats: int):
     """FATROP on step k's OCP, warm-started from its own shifted solution of step k - 1."""
+    ref = _ref()
     prev = recs[k - 1]
     r_prev = ocp.solve(np.asarray(prev.data.x0), prev.data.surf, frame, task, warm=_ref_warm(prev))
     warm = ref.shift_warm(r_prev)
@@ -105,6 +114,7 @@ def latency_row(model, N, cfg, spline, frame, args):
     recs = loop.run_steps(args.loop_steps)
     t_loop = time.perf_counter() - t0
     idx = sample_steps(args.loop_steps, args.steps)
+    ref = _ref()
     shape = ref._shape_of(model, recs[0].data.surf)
     t0 = time.perf_counter()
     ocp = ref.get_solver(model, N, shape, "fatrop", tol=cfg.mpc.tol, obj_scale=cfg.mpc.obj_scale,
@@ -203,6 +213,9 @@ def main(argv=None):
     ap.add_argument("--batch-horizon", type=int, default=50)
     ap.add_argument("--fatrop-jit", action="store_true",
                     help="CasADi jit (C compile) for FATROP's functions; builds take minutes")
+    ap.add_argument("--batch-only", action="store_true",
+                    help="only the batched throughput (no FATROP, no casadi needed; e.g. on a GPU)")
+    ap.add_argument("--batch-models", nargs="*", default=None, help="models for the throughput (default: first of --models)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = ExperimentConfig()
@@ -220,7 +233,7 @@ def main(argv=None):
           f"{'jit (gcc -O2)' if args.fatrop_jit else 'non-jit (CasADi SX virtual machine, expand=True)'}, "
           f"warm start primal only, time = wall time of the CasADi call; best of {args.repeats}")
     rows, rt, records = [], [], {}
-    for model in args.models:
+    for model in ([] if args.batch_only else args.models):
         for N in args.horizons:
             row, recs = latency_row(model, N, cfg, spline, frame, args)
             row["loadavg"] = list(os.getloadavg())
@@ -243,17 +256,19 @@ def main(argv=None):
             print(f"{r['model']:<13}{r['N']:>3}{r['max_iter']:>7}{r['J']:>11.4e}{r['J_converged']:>11.4e}"
                   f"{r['J_ratio']:>7.3f}{r['median_ms']:>8.2f}{r['p95_ms']:>8.2f}{r['steps_at_budget']:>10}"
                   f"{r['steps_fallback']:>9}{r['max_abs_u']:>8.4f}{r['max_abs_qd']:>8.4f}")
-    batch = None
-    bkey = (args.models[0], args.batch_horizon)
-    if args.batch > 0:
+    batch = []
+    for bmodel in (args.batch_models or args.models[:1]) if args.batch > 0 else []:
+        bkey = (bmodel, args.batch_horizon)
         if bkey not in records:
             static = LoopStatic(bkey[0], bkey[1], cfg)
             records[bkey] = SteppedLoop(static, make_run(spline, frame, cfg, bkey[1], seed=args.seed)).run_steps(
                 min(args.loop_steps, args.batch))
-        batch = batch_throughput(bkey[0], bkey[1], cfg, records[bkey], args.batch, args.repeats)
-        print(f"\nBatched throughput ({info['backend']}, single-threaded XLA): {batch['batch']} OCPs at "
-              f"N = {batch['N']} ({batch['model']}) in {batch['seconds']:.3f} s = {batch['solves_per_s']:.1f} "
-              f"solves/s; converged {batch['converged']}/{batch['batch']}, max iterations {batch['max_iterations']}")
+        b = batch_throughput(bkey[0], bkey[1], cfg, records[bkey], args.batch, args.repeats)
+        batch.append(b)
+        print(f"\nBatched throughput ({info['backend']}, {jax.devices()[0].device_kind}): {b['batch']} OCPs at "
+              f"N = {b['N']} ({b['model']}) in {b['seconds']:.3f} s = {b['solves_per_s']:.1f} "
+              f"solves/s; converged {b['converged']}/{b['batch']}, max iterations {b['max_iterations']}; "
+              f"compile + first call {b['compile_and_first_s']:.1f} s", flush=True)
     load_end = list(os.getloadavg())
     print(f"\nload average at end: {load_end}")
     if args.out:

@@ -70,7 +70,8 @@ def test_config_garbage_gives_a_clear_value_error(cls, data):
 
 GOOD = {"seed": 0, "model": "rbfn", "horizon": 1, "fingerprint": "x", "J": 1.0, "rms_e": [0.0] * 5,
         "max_abs_u": 0.5, "max_abs_qd": 0.5, "max_abs_q": 1.0, "status_counts": [1, 0, 0, 0], "fallbacks": 0,
-        "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0}
+        "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0,
+        "peak_torque": [None] * 6}
 
 JSON = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), st.just(10**400),
@@ -99,6 +100,7 @@ def _usable(rec):
     for f in ("max_abs_u", "max_abs_qd", "max_abs_q", "mean_iterations", "max_kkt"):
         assert _number(rec[f]), f
     assert len(rec["rms_e"]) == 5 and all(map(_number, rec["rms_e"]))
+    assert len(rec["peak_torque"]) == 6 and all(v is None or _number(v) for v in rec["peak_torque"])
     assert len(rec["status_counts"]) == 4 and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
                                                   for c in rec["status_counts"])
     assert rec["model"] in C.MODEL_KINDS and isinstance(rec["fingerprint"], str)

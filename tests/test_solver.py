@@ -260,7 +260,7 @@ def _check_kkt(inst, s, kind, idx):
     for i in idx:
         r = s["ipopt"][i]
         d, sol = _take(inst["data"], i), _take(s["sol"], i)
-        lam_g, lam_x, _ = _casadi_multipliers(st, d, sol)
+        lam_g, lam_x, gu = _casadi_multipliers(st, d, sol)
         x0 = np.asarray(d.x0)
         res = ref.kkt_residuals(dict(x=np.vstack([x0, np.asarray(sol.X)]), u=np.asarray(sol.U), lam_g=lam_g,
                                      lam_x=lam_x, P=r["P"]), kind, d.surf, x0=x0, solver="ipopt")
@@ -271,8 +271,12 @@ def _check_kkt(inst, s, kind, idx):
         # Same meaning as the solver's own stats: the state rows vanish by the
         # costate construction, so the stationarity is the solver's reduced
         # gradient; lam_x = z_U - z_L can only lower the complementarity.
+        # Round-off floor: the reference sums terms of size |lam| (costates of
+        # the 1e4-scaled objective) in another order, so near-zero
+        # stationarities agree only to ~N eps |lam|.
+        floor = 4 * lam_g.size * np.finfo(float).eps * max(np.max(np.abs(lam_g)), np.max(np.abs(gu)), 1.0)
         assert abs(res["stationarity"] - float(s["stats"].stationarity[i])) <= (
-            1e-6 * float(s["stats"].stationarity[i]) + 1e-13), (lbl, res, s["stats"].stationarity[i])
+            1e-6 * float(s["stats"].stationarity[i]) + floor), (lbl, res, s["stats"].stationarity[i], floor)
         assert res["complementarity"] <= float(s["stats"].complementarity[i]) * (1 + 1e-9) + 1e-16
 
 
