@@ -21,6 +21,15 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
 * the barrier parameter follows IPOPT's monotone (Fiacco-McCormick) rule
   mu <- max(tol/10, min(kappa_mu mu, mu^theta_mu)) once the barrier
   subproblem is solved to kappa_eps mu;
+* blocked steps: with lambda = 1e-9 the inputs are nearly free, so where the
+  optimum moves far (e.g. onto the velocity limits) the Newton step can be
+  orders of magnitude too long and fraction-to-boundary cuts it to ~1e-3;
+  with one dual step length for all multipliers, those of the blocking
+  bounds then grow only as fast as that, and the method stalls (measured:
+  KKT stuck at ~13 for 60 iterations).  When the primal step is below 0.05
+  the multipliers take per-component fraction-to-boundary steps (they enter
+  only through Sigma and the merit function is primal, so the globalisation
+  is unchanged) and mu is raised x10 (at most to mu_cold);
 * termination: IPOPT's scaled KKT error E_0 (stationarity with the costates
   as dynamics multipliers, complementarity) below ``tol`` on the objective
   scaled by ``obj_scale`` (SPEC "Convergence").  The primal infeasibility is
@@ -58,6 +67,10 @@ _S_MAX = 100.0
 _KAPPA_SIGMA = 1e10
 _ARMIJO = 1e-4
 _BOUND_PUSH = 1e-3  # relative push of the warm start into the interior
+# Blocked steps (primal step length below _BLOCKED): the iterate runs into
+# bounds the barrier did not anticipate; see the module docstring.
+_BLOCKED = 0.05
+_MU_RAISE = 10.0
 
 
 class Solution(NamedTuple):
@@ -361,8 +374,8 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     def body(s: _IPState):
         sol, E, J = s.sol, s.E, s.J
-        mu = sol.mu
         sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
+        mu = sol.mu
         w = data.task.weights
         # Barrier QP data (primal-dual Hessian, barrier gradient); padding
         # stages get R = 1 and no gradient, so their steps are exactly zero.
@@ -424,10 +437,15 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
         U = sol.U + alpha * dU
         X = sol.X + alpha * dX
+        blocked = alpha < _BLOCKED
         sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
 
         def zsafe(z, dz, s):
-            z = z + a_d * dz
+            # A blocked step: each multiplier takes its own fraction-to-boundary
+            # step, so those of the bounds that blocked the primal step reach
+            # their Newton values at once instead of creeping with a_d.
+            a_i = jnp.where(dz < 0.0, jnp.minimum(1.0, -tau * z / jnp.where(dz < 0.0, dz, -1.0)), 1.0)
+            z = z + jnp.where(blocked, a_i, a_d) * dz
             return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
 
         new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
@@ -439,6 +457,10 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             e_mu, _ = _kkt_error(parts, new.mu)
             mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
             new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
+        # A blocked step also means mu is too small for where the iterate is
+        # (a warm start far from the new optimum): raise it, at most to mu_cold.
+        new = new._replace(mu=jnp.where(blocked, jnp.maximum(new.mu, jnp.minimum(cfg.mu_cold, _MU_RAISE * mu)),
+                                        new.mu))
         kkt, comp = _kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
                   & jnp.isfinite(kkt))

@@ -292,8 +292,6 @@ def test_kkt_residuals_ipopt_scaled(iset, kind):
     _check_kkt(inst, s, kind, _select(inst, pushed=False))
 
 
-@pytest.mark.xfail(strict=True, reason="solver bug: with the velocity bounds active at the optimum "
-                   "(velocity-pushed instances) the SQP stalls at MAX_ITER, IPOPT-scaled KKT ~12")
 @pytest.mark.parametrize("kind", KINDS)
 def test_active_velocity_limits(small, kind):
     inst, s = small[kind]
