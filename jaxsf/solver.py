@@ -26,8 +26,9 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   orders of magnitude too long and fraction-to-boundary cuts it to ~1e-3;
   with one dual step length for all multipliers, those of the blocking
   bounds then grow only as fast as that, and the method stalls (measured:
-  KKT stuck at ~13 for 60 iterations).  When the primal step is below 0.05
-  the multipliers take per-component fraction-to-boundary steps (they enter
+  KKT stuck at ~13 for 60 iterations).  When the fraction-to-boundary step
+  is below 0.05 (a failed line search near the optimum does not count) the
+  multipliers take per-component fraction-to-boundary steps (they enter
   only through Sigma and the merit function is primal, so the globalisation
   is unchanged) and mu is raised x10 (at most to mu_cold);
 * termination: IPOPT's scaled KKT error E_0 (stationarity with the costates
@@ -437,7 +438,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
         U = sol.U + alpha * dU
         X = sol.X + alpha * dX
-        blocked = alpha < _BLOCKED
+        blocked = a_p < _BLOCKED  # fraction to boundary, not a failed line search
         sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
 
         def zsafe(z, dz, s):
