@@ -55,6 +55,13 @@ TASK_WC = TASK._replace(lam=jnp.asarray(1e-4))  # the well-conditioned variant
 TASK_FAST = TASK._replace(v_ref=jnp.asarray(2.0))  # demands more speed than the joints have
 TOL_OBJ = 1e-6  # relative, against IPOPT at tol 1e-10 (issue 4 acceptance)
 TOL_KKT = 1e-9  # SPEC "Convergence"
+# What a scaled-KKT tolerance of 1e-9 buys in the objective, absolute: 10 tol
+# on the 1e4-scaled cost.  Only near-zero-cost OCPs reach it: "full" loop
+# step 126 (J = 5.6e-8) stops 1.7e-13 (GT) .. 4.8e-13 (RBFN) above IPOPT,
+# i.e. 3e-6 relative, while the same OCP solved at tol 1e-10 is 4e-10
+# relative from IPOPT and below it at 1e-11 (a tolerance effect, not another
+# local minimum).
+OBJ_FLOOR = 10 * TOL_KKT / CFG.mpc.obj_scale
 TOL_U0 = 1e-6  # at lambda = 1e-4
 TOL_BATCH = 1e-10
 LOOP_STEPS = np.linspace(0, N_LOOP - 1, 20).round().astype(int)
@@ -225,7 +232,7 @@ def _check_objective(inst, s, kind, idx):
         j_jax = float(s["stats"].objective[i])
         # the solver's reported objective is the SPEC cost of its trajectory (independent CasADi code)
         assert abs(ocp_ip.objective(xt, U, r["P"]) - j_jax) <= 1e-10 * j_jax
-        assert j_jax <= r["obj"] * (1.0 + TOL_OBJ), (inst["label"][i], j_jax, r["obj"])
+        assert j_jax <= r["obj"] * (1.0 + TOL_OBJ) + OBJ_FLOOR, (inst["label"][i], j_jax, r["obj"])
         # feasible: the box limits hold exactly (interior-point iterates are strictly inside)
         assert np.all(np.abs(U) < CFG.robot.u_max) and np.all(np.abs(X[:, 6:]) < CFG.robot.qd_max)
 
