@@ -204,7 +204,7 @@ class MPCConfig:
         _int_in("max_ls", self.max_ls, 1, 60)
         _positive("mu_init", self.mu_init, upper=1e3)
         _positive("mu_cold", self.mu_cold, upper=1e3)
-        if self.hessian not in ("gauss_newton", "exact"):
+        if not isinstance(self.hessian, str) or self.hessian not in ("gauss_newton", "exact"):
             raise ValueError(f"hessian must be 'gauss_newton' or 'exact', got {self.hessian!r}")
 
 
@@ -235,7 +235,7 @@ class EstimatorConfig:
     gate_floor: float = 0.005  # m, smallest gate half-width
 
     def __post_init__(self):
-        if self.model not in MODEL_KINDS:
+        if not isinstance(self.model, str) or self.model not in MODEL_KINDS:
             raise ValueError(f"model must be one of {MODEL_KINDS}, got {self.model!r}")
         _int_in("buffer_len", self.buffer_len, 1, 100000)
         _int_in("n_rbf", self.n_rbf, 1, 100)
@@ -322,7 +322,7 @@ class SweepConfig:
         if not models:
             raise ValueError("models must not be empty")
         for m in models:
-            if m not in MODEL_KINDS:
+            if not isinstance(m, str) or m not in MODEL_KINDS:
                 raise ValueError(f"models must be drawn from {MODEL_KINDS}, got {m!r}")
         _set(self, "models", models)
         horizons = _seq("horizons", self.horizons)
