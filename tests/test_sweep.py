@@ -34,10 +34,15 @@ def test_plan_pad_and_group():
         sw.plan(sweep, cfg, "bogus")
 
 
-@pytest.mark.xfail(reason="known defect: XLA:CPU round-off depends on the batch size (batch of 2 vs 1), and the "
-                          "RBFN fit's discrete decisions amplify it past 1e-9 within 50 steps; see the issue 5 notes",
-                   strict=False)
-@pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
+_BATCH_DEFECT = pytest.mark.xfail(
+    reason="known defect: XLA:CPU round-off depends on the batch size (batch of 2 vs 1); the estimated models' "
+           "closed loops amplify it past 1e-9 within 50 steps (RBFN: discrete fit decisions; quadratic: flat OCP "
+           "directions, seen failing after the solver's blocked-step change); see the issue 5 notes",
+    strict=False)
+
+
+@pytest.mark.parametrize("model", [pytest.param("rbfn", marks=_BATCH_DEFECT),
+                                   pytest.param("quadratic", marks=_BATCH_DEFECT), "ground_truth"])
 def test_batched_sweep_equals_single_runs(model):
     """50-step closed loops, 1 surface, 2 horizons: the one-call batch of the
     sweep (padded horizons, vmapped) equals each run computed alone by the
