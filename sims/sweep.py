@@ -82,9 +82,29 @@ def load_timing(path):
         return None
     with open(path) as f:
         data = json.load(f)
+    if isinstance(data, dict) and "mpc" not in data and isinstance(data.get("latency"), list):
+        data = timing_from_bench(data)
     if not isinstance(data, dict) or "mpc" not in data:
-        raise ValueError(f"{path}: not a timing file of sims.bench_mpc (no 'mpc' table)")
+        raise ValueError(f"{path}: not a timing file of sims.bench_mpc (no 'latency' rows or 'mpc' table)")
     return data
+
+
+def timing_from_bench(bench: dict) -> dict:
+    """The {"mpc": {model: {N: {"median_ms", "p95_ms"}}}, "machine"} table of
+    report.claims/fig6 from the JSON ``sims.bench_mpc --out`` writes (its
+    jaxsf latency rows; the estimator is timed by sims.bench_estimator, not here)."""
+    mpc = {}
+    for row in bench["latency"]:
+        try:
+            model, n = str(row["model"]), int(row["N"])
+            med, p95 = float(row["jax_median_ms"]), float(row["jax_p95_ms"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"bench_mpc latency row {row!r}: {exc}") from None
+        mpc.setdefault(model, {})[n] = {"median_ms": med, "p95_ms": p95}
+    m = bench.get("machine", {})
+    machine = f"{m.get('processor', '?')}, {m.get('cpu_count', '?')} CPUs, {m.get('backend', '?')}" if isinstance(
+        m, dict) else str(m)
+    return {"mpc": mpc, "machine": machine}
 
 
 def one_sweep(args, cfg, sweep, out):

@@ -131,3 +131,26 @@ def test_validate_record_rejects_garbage():
     for bad in ({"J": float("nan")}, {"J": -1.0}, {"J": True}, {"rms_e": [0.0]}, {"status_counts": "x"}):
         with pytest.raises(ValueError):
             sw.validate_record({**good, **bad})
+
+
+def test_sweep_reads_the_timing_json_bench_mpc_writes(tmp_path):
+    """`sims.sweep --bench` takes the file `sims.bench_mpc --out` writes (its
+    'latency' rows) and turns it into report.claims' timing table; a file of
+    neither format is a ValueError naming what is missing."""
+    from sims.sweep import load_timing
+
+    rows = [{"model": "rbfn", "N": 10, "jax_median_ms": 2.0, "jax_p95_ms": 3.0},
+            {"model": "rbfn", "N": 20, "jax_median_ms": 4.0, "jax_p95_ms": 12.0}]
+    p = tmp_path / "bench_mpc.json"
+    p.write_text(json.dumps({"machine": {"processor": "x86_64", "cpu_count": 2, "backend": "cpu"}, "latency": rows}))
+    t = load_timing(str(p))
+    assert t["mpc"] == {"rbfn": {10: {"median_ms": 2.0, "p95_ms": 3.0}, 20: {"median_ms": 4.0, "p95_ms": 12.0}}}
+    from jaxsf import report
+    rec = {"seed": 0, "model": "rbfn", "horizon": 10, "J": 1.0, "status_counts": [1, 0, 0, 0], "max_abs_u": 0.5,
+           "max_abs_qd": 0.5, "fallbacks": 0}
+    c5 = report.claims([rec], t)[-1]
+    assert c5["holds"] is False and "12" in c5["measured"]  # worst p95 12 ms > 10 ms
+    bad = tmp_path / "other.json"
+    bad.write_text(json.dumps({"latency": "x"}))
+    with pytest.raises(ValueError, match="latency"):
+        load_timing(str(bad))
