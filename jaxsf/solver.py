@@ -314,10 +314,14 @@ def _merit(data, c, U, X, E, mu, bnds):
     return F - mu * bar
 
 
+def _ftb_each(s, ds, tau):
+    """Per component, the largest alpha in (0, 1] with s + alpha ds >= (1 - tau) s."""
+    return jnp.minimum(1.0, jnp.where(ds < 0.0, -tau * s / jnp.where(ds < 0.0, ds, -1.0), jnp.inf))
+
+
 def _ftb(s, ds, tau):
-    """Largest alpha in (0, 1] with s + alpha ds >= (1 - tau) s (fraction to boundary)."""
-    ratio = jnp.where(ds < 0.0, -tau * s / jnp.where(ds < 0.0, ds, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio))
+    """Largest alpha in (0, 1] with s + alpha ds >= (1 - tau) s for all components (fraction to boundary)."""
+    return jnp.min(_ftb_each(s, ds, tau))
 
 
 # --------------------------------------------------------------------------
@@ -375,8 +379,8 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     def body(s: _IPState):
         sol, E, J = s.sol, s.E, s.J
-        sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
         mu = sol.mu
+        sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
         w = data.task.weights
         # Barrier QP data (primal-dual Hessian, barrier gradient); padding
         # stages get R = 1 and no gradient, so their steps are exactly zero.
@@ -445,8 +449,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             # A blocked step: each multiplier takes its own fraction-to-boundary
             # step, so those of the bounds that blocked the primal step reach
             # their Newton values at once instead of creeping with a_d.
-            a_i = jnp.where(dz < 0.0, jnp.minimum(1.0, -tau * z / jnp.where(dz < 0.0, dz, -1.0)), 1.0)
-            z = z + jnp.where(blocked, a_i, a_d) * dz
+            z = z + jnp.where(blocked, _ftb_each(z, dz, tau), a_d) * dz
             return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
 
         new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
