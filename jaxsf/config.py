@@ -194,9 +194,16 @@ class MPCConfig:
     mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
     hessian: str = "exact"  # "exact": Newton (GN + residual curvature, GN step where not PD); "gauss_newton"
+    # Stages per loop iteration of the Riccati recursion's scans (lax.scan's
+    # ``unroll``; >= horizon unrolls fully).  Results are identical; only
+    # speed changes: a GPU pays a fixed launch/loop cost per scan iteration.
+    # Measured on one H100 (270 OCPs, N = 50): unroll 50 was slower than 1
+    # (0.166 vs 0.153 s per batch) and compiled 2.4x longer, hence default 1.
+    unroll: int = 1
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
+        _int_in("unroll", self.unroll, 1, 10000)
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
         _positive("obj_scale", self.obj_scale, upper=1e12)

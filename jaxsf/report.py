@@ -266,3 +266,90 @@ def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: fl
 def ensure_dir(path: str) -> str:
     os.makedirs(path, exist_ok=True)
     return path
+
+
+def plant_comparison(ideal: Sequence[Dict], dynamic: Sequence[Dict], torque_limits: Sequence[float],
+                     reference: Optional[Sequence[Dict]] = None) -> List[Dict]:
+    """Per (model, horizon): J of the dynamic plant against the ideal one (and,
+    if given, of the ideal plant against the ``reference`` plant, e.g. the
+    double integrator), and the peak joint torques of the dynamic plant.
+
+    Runs are matched by (model, horizon, seed); ratios are J_a / J_b per run.
+    Returns rows with medians over the seeds, min/max ratios, the largest peak
+    torque per joint over the seeds (N m, 6 values) and its largest fraction of
+    the joint's limit.
+    """
+    key = lambda r: (r["model"], r["horizon"], r["seed"])  # noqa: E731
+    idl = {key(r): r for r in ideal}
+    dyn = {key(r): r for r in dynamic}
+    ref = {key(r): r for r in reference} if reference is not None else {}
+    lim = np.asarray(torque_limits, dtype=float)
+    rows = []
+    for m, n in sorted({(k[0], k[1]) for k in idl if k in dyn}, key=lambda t: (t[0], t[1])):
+        seeds = sorted(k[2] for k in idl if k[:2] == (m, n) and k in dyn)
+        Ji = np.array([idl[(m, n, s)]["J"] for s in seeds])
+        Jd = np.array([dyn[(m, n, s)]["J"] for s in seeds])
+        tau = np.array([[np.nan if v is None else v for v in dyn[(m, n, s)]["peak_torque"]] for s in seeds], float)
+        peak = np.nanmax(tau, axis=0)
+        row = dict(model=m, horizon=n, n_runs=len(seeds), J_ideal_median=float(np.median(Ji)),
+                   J_dynamic_median=float(np.median(Jd)), dyn_over_ideal_median=float(np.median(Jd / Ji)),
+                   dyn_over_ideal_min=float(np.min(Jd / Ji)), dyn_over_ideal_max=float(np.max(Jd / Ji)),
+                   peak_torque=[float(v) for v in peak], peak_torque_fraction=float(np.nanmax(peak / lim)))
+        rs = [s for s in seeds if (m, n, s) in ref]
+        if rs:
+            Jr = np.array([ref[(m, n, s)]["J"] for s in rs])
+            Jir = np.array([idl[(m, n, s)]["J"] for s in rs])
+            row.update(J_reference_median=float(np.median(Jr)), ideal_over_reference_median=float(np.median(Jir / Jr)),
+                       ideal_over_reference_min=float(np.min(Jir / Jr)), ideal_over_reference_max=float(np.max(Jir / Jr)))
+        rows.append(row)
+    return rows
+
+
+def plant_comparison_table(rows: Sequence[Dict]) -> str:
+    """Plain-text table of :func:`plant_comparison` rows."""
+    has_ref = any("J_reference_median" in r for r in rows)
+    h = f"{'model':<13}{'N':>3} {'J ideal':>10} {'J dyn':>10} {'dyn/ideal med (min..max)':>27}"
+    if has_ref:
+        h += f" {'J ref':>10} {'ideal/ref med (min..max)':>26}"
+    h += f"  {'peak |tau| per joint [N m]':<38} {'max tau/limit':>13}"
+    lines = [h, "-" * len(h)]
+    for r in rows:
+        s = (f"{r['model']:<13}{r['horizon']:>3} {r['J_ideal_median']:>10.4e} {r['J_dynamic_median']:>10.4e} "
+             f"{r['dyn_over_ideal_median']:>8.4f} ({r['dyn_over_ideal_min']:.3f}..{r['dyn_over_ideal_max']:.3f})")
+        if has_ref:
+            s += (f" {r.get('J_reference_median', float('nan')):>10.4e} {r.get('ideal_over_reference_median', float('nan')):>8.4f}"
+                  f" ({r.get('ideal_over_reference_min', float('nan')):.3f}..{r.get('ideal_over_reference_max', float('nan')):.3f})")
+        s += "  " + " ".join(f"{v:5.1f}" for v in r["peak_torque"]) + f" {r['peak_torque_fraction']:>13.3f}"
+        lines.append(s)
+    return "\n".join(lines)
+
+
+def fig_plants(rows: Sequence[Dict], torque_limits: Sequence[float], path: str) -> None:
+    """Two panels: median J per horizon for the ideal and dynamic plants (per
+    model), and the largest peak torque per joint as a fraction of its limit."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    lim = np.asarray(torque_limits, float)
+    for m in MODEL_LABELS:
+        rr = sorted((r for r in rows if r["model"] == m), key=lambda r: r["horizon"])
+        if not rr:
+            continue
+        n = [r["horizon"] for r in rr]
+        a1.plot(n, [r["J_ideal_median"] for r in rr], "o-", color=MODEL_COLORS[m], label=f"{MODEL_LABELS[m]} ideal")
+        a1.plot(n, [r["J_dynamic_median"] for r in rr], "x--", color=MODEL_COLORS[m], label=f"{MODEL_LABELS[m]} dynamic")
+    a1.set_xscale("log")
+    a1.set_yscale("log")
+    a1.set_xlabel("horizon N")
+    a1.set_ylabel("median J over surfaces")
+    a1.legend(fontsize=7)
+    a1.grid(alpha=0.3)
+    frac = np.nanmax(np.array([r["peak_torque"] for r in rows]), axis=0) / lim
+    a2.bar(np.arange(1, len(lim) + 1), frac, color="0.5")
+    a2.axhline(1.0, color="r", lw=1, label="torque limit")
+    a2.set_xlabel("joint")
+    a2.set_ylabel("max peak |tau| / limit (all runs)")
+    a2.set_ylim(0, 1.1)
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

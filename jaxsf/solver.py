@@ -187,13 +187,14 @@ def chol_solve_small(H, rhs):
     return jnp.stack(x)
 
 
-def riccati_solve(A, B, Q, q, R, r):
+def riccati_solve(A, B, Q, q, R, r, unroll: int = 1):
     """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
     s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0.
 
     Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6) diagonal, r (N, 6) for
-    u_0..u_{N-1}.  Returns dU (N, 6), dX (N, 12).
+    u_0..u_{N-1}.  ``unroll`` (static): stages per scan iteration (speed
+    only).  Returns dU (N, 6), dX (N, 12).
     """
     N = R.shape[0]
     Qprev = jnp.concatenate([jnp.zeros((1, NX, NX)), Q[:-1]], axis=0)  # Q_{k} paired with u_k
@@ -213,7 +214,8 @@ def riccati_solve(A, B, Q, q, R, r):
         p_new = qk + A.T @ p + G.T @ kff
         return (P_new, p_new), (K, kff)
 
-    _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True)
+    _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True,
+                                 unroll=min(unroll, N))
 
     def fwd(dx, xs):
         Kk, kk = xs
@@ -221,8 +223,7 @@ def riccati_solve(A, B, Q, q, R, r):
         dxn = A @ dx + B @ du
         return dxn, (du, dxn)
 
-    _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff))
-    del N
+    _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff), unroll=min(unroll, N))
     return dU, dX
 
 
@@ -400,7 +401,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             S = jax.vmap(lambda x, we: ocp_mod.tasks.task_residual_curvature(
                 x, we, st.kind, data.surf, data.frame, data.task, st.robot, st.tool))(sol.X, m * w * E)
             Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * S
-        dU, dX = riccati_solve(A, B, Q, q, R, r)
+        dU, dX = riccati_solve(A, B, Q, q, R, r, unroll=cfg.unroll)
         step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
         dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
         # Fraction to boundary (primal and dual separately), active stages only.

@@ -216,9 +216,12 @@ def main(argv=None):
     ap.add_argument("--batch-only", action="store_true",
                     help="only the batched throughput (no FATROP, no casadi needed; e.g. on a GPU)")
     ap.add_argument("--batch-models", nargs="*", default=None, help="models for the throughput (default: first of --models)")
+    ap.add_argument("--unroll", type=int, default=1,
+                    help="Riccati stages per scan iteration (MPCConfig.unroll; speed only)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = ExperimentConfig()
+    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=args.unroll))
     args.loop_steps = args.loop_steps or cfg.sim.n_steps
     rt_models = args.models if args.rt_models is None else args.rt_models
     rt_horizons = args.horizons if args.rt_horizons is None else args.rt_horizons

@@ -43,6 +43,8 @@ def _parse(argv):
     p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
     p.add_argument("--bench", default=None, help="timing JSON of sims.bench_mpc for Fig. 6 and claim 5")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
+    p.add_argument("--unroll", type=int, default=None,
+                   help="Riccati stages per scan iteration (MPCConfig.unroll, default 1; speed only)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -66,11 +68,22 @@ def configs(args, amplitude=None):
     amp = amplitude if amplitude is not None else args.amplitude
     if amp is not None:
         cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
+    if args.unroll is not None:
+        cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=args.unroll))
     if args.weights:
         from jaxsf.tuning import load_weights
 
         cfg = cfg.replace(task=load_weights(args.weights))
     return cfg, sweep
+
+
+def _device_memory() -> dict:
+    """Peak memory of the first device as JAX's allocator reports it (GPU), else {}."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    out = {k: int(stats[k]) for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
+    return {f"device_{k}": v for k, v in out.items()}
 
 
 def _plant_name(s: str) -> str:
@@ -126,8 +139,10 @@ def one_sweep(args, cfg, sweep, out):
     meta = {"computed_runs": res.computed, "wall_s": res.wall_s, "first_call_s": res.compile_s,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": args.strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
-            "n_steps": cfg.sim.n_steps}
-    print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)")
+            "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll, **_device_memory()}
+    peak = meta.get("device_peak_bytes_in_use")
+    print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)"
+          + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
     timing = load_timing(args.bench or os.path.join(out, "bench_mpc.json"))

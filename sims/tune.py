@@ -15,6 +15,7 @@ evaluation 0..9 by default (SPEC).  ``--steps`` shortens the training runs
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -46,6 +47,8 @@ def parse_args(argv=None):
                    help="differentiate through the estimator's warm start too (default for rbfn: cut)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop Adam once this much wall time is spent (the iterations done are recorded)")
+    p.add_argument("--unroll", type=int, default=1,
+                   help="Riccati stages per scan iteration (MPCConfig.unroll; speed only, e.g. 50 on a GPU)")
     p.add_argument("--out", default="out/tune")
     return p.parse_args(argv)
 
@@ -80,6 +83,7 @@ def main(argv=None):
     a = parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     cfg = ExperimentConfig()
+    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=a.unroll))
     detach = a.model == "rbfn" and not a.exact_estimator_grad
     static = sim.LoopStatic(a.model, a.horizon, cfg, detach_estimate=detach)
     theta0 = tuning.initial_params(cfg, a.model)

@@ -434,3 +434,20 @@ def test_safe_input_limits(q, qd, u0, fb, status):
         if use_sol:
             ok = both & (np.abs(u0) <= r.u_max) & (lo_q <= u0) & (u0 <= hi_q) & (np.abs(qd + dt * u0) <= r.qd_max)
             assert np.all(np.abs(u[ok] - u0[ok]) <= 1e-9)
+
+
+@pytest.mark.parametrize("unroll", [3, 20])
+def test_riccati_unroll_changes_nothing_but_speed(unroll):
+    """MPCConfig.unroll only unrolls the Riccati scans: the step equals the
+    rolled recursion's to round-off (1e-12 relative) on a random SPD LQ problem."""
+    rng = np.random.default_rng(7)
+    n = 20
+    A, B = ocp.dynamics_matrices(0.01)
+    G = rng.normal(size=(n, 12, 12))
+    Q = jnp.asarray(np.einsum("nij,nkj->nik", G, G) + 1e-3 * np.eye(12))
+    q, R, r = (jnp.asarray(rng.normal(size=(n, 12))), jnp.asarray(rng.uniform(1e-6, 1.0, (n, 6))),
+               jnp.asarray(rng.normal(size=(n, 6))))
+    dU1, dX1 = jax.jit(solver.riccati_solve)(A, B, Q, q, R, r)
+    dU2, dX2 = jax.jit(solver.riccati_solve, static_argnames="unroll")(A, B, Q, q, R, r, unroll=unroll)
+    for a, b in ((dU1, dU2), (dX1, dX2)):
+        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-12 * np.max(np.abs(np.asarray(a)))
