@@ -35,9 +35,13 @@ def test_plan_pad_and_group():
 
 
 _BATCH_DEFECT = pytest.mark.xfail(
-    reason="known defect: XLA:CPU round-off depends on the batch size (batch of 2 vs 1); the estimated models' "
-           "closed loops amplify it past 1e-9 within 50 steps (RBFN: discrete fit decisions; quadratic: flat OCP "
-           "directions, seen failing after the solver's blocked-step change); see the issue 5 notes",
+    reason="known defect, located: XLA:CPU compiles a vmapped batch of one as the unbatched program and emits "
+           "the RBFN fit's J^T J (105x20) and J^T r differently there (YNNPACK fusion / fused loop vs batched dot: "
+           "1.4e-14 and 1.1e-15; YNNPACK also takes elementwise/reduce ops from 4096 elements, so batch 1 vs 2 "
+           "differ even for multiply-and-sum); the first RBFN estimate differs by 8.9e-15 and the loop amplifies "
+           "it to |du| 5e-3 by step 15. Quadratic: estimator bitwise equal to step 21, the solve differs by 1e-16 "
+           "at step 15, |du| 2e-9 by step 47. Batch 2 vs 20 differs too (a second, unidentified op). See the "
+           "issue 5 notes",
     strict=False)
 
 
