@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxsf.config import RobotConfig, ToolConfig
 
@@ -65,6 +66,80 @@ def task_pose(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConf
     T = ee_pose(q, robot)
     # Translation along the flange z axis (cheaper than a 4x4 product).
     return T.at[:3, 3].add(tool.task_offset * T[:3, 2])
+
+
+def joint_axes(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
+    """Task pose and the joint axes, all in the world frame.
+
+    Returns (T (4, 4), z (6, 3), o (6, 3)): T the task pose (as
+    :func:`task_pose`), z_j the unit axis and o_j a point of revolute joint j
+    (the z axis and origin of DH frame j - 1; frame 0 is the base).
+    Joint j turns everything after it about the line (o_j, z_j), which is
+    what :func:`point_derivatives` and :func:`direction_derivatives` use.
+    """
+    Ts = link_poses(q, robot)
+    T = Ts[-1].at[:3, 3].add(tool.task_offset * Ts[-1][:3, 2])
+    prev = jnp.concatenate([jnp.eye(4)[None], Ts[:-1]], axis=0)  # frames 0..5
+    return T, prev[:, :3, 2], prev[:, :3, 3]
+
+
+# Index grids that sort a pair / triple of joint indices (static).
+_IJ = np.indices((6, 6))
+_LO2, _HI2 = _IJ.min(axis=0), _IJ.max(axis=0)
+_IJK = np.sort(np.indices((6, 6, 6)), axis=0)
+
+
+def _sym2(M):
+    """M[min(i, j), max(i, j)] for M (6, 6, ...): the upper triangle mirrored."""
+    return M[_LO2, _HI2]
+
+
+def direction_derivatives(z, r):
+    """First and second q-derivatives of a unit vector r (3,) fixed in the last link.
+
+    Joint j rotates r about z_j, so dr/dq_j = z_j x r, and since every joint
+    axis z_b (b >= a) is itself turned by joint a,
+        d^2 r / dq_a dq_b = z_a x (z_b x r)        (a <= b).
+    Args: z (6, 3) joint axes (:func:`joint_axes`).  Returns D1 (6, 3) with
+    D1[j] = dr/dq_j and D2 (6, 6, 3), symmetric in its first two axes.
+    """
+    D1 = jnp.cross(z, r[None, :])
+    D2 = jnp.cross(z[:, None, :], D1[None, :, :])  # valid for a <= b
+    return D1, _sym2(D2)
+
+
+def point_derivatives(z, w, order: int = 3):
+    """q-derivatives up to ``order`` (2 or 3) of a point P fixed in the last link.
+
+    With w_j = P - o_j (o_j on joint axis j), dP/dq_j = z_j x w_j, and every
+    further derivative by joint a rotates the previous vector (all its parts
+    sit after joint a when a is the smallest index), so for sorted indices
+        d^2 P / dq_a dq_b        = z_a x (z_b x w_b)              (a <= b),
+        d^3 P / dq_a dq_b dq_c   = z_a x (z_b x (z_c x w_c))      (a <= b <= c).
+    Args: z (6, 3) joint axes, w (6, 3) P - o_j.  Returns D1 (6, 3), D2
+    (6, 6, 3), and for order 3 also L2 (6, 6, 3): z_a x (z_b x w_b) for all
+    (a, b) unsymmetrised, from which :func:`third_derivative_contracted`
+    forms D3 contracted with a vector.
+    """
+    D1 = jnp.cross(z, w)
+    L2 = jnp.cross(z[:, None, :], D1[None, :, :])
+    if order == 2:
+        return D1, _sym2(L2)
+    return D1, _sym2(L2), L2
+
+
+def third_derivative_contracted(z, L2, g, qd):
+    """sum_j qd_j g . d^3 P / dq_i dq_j dq_k, (6, 6), from L2 of
+    :func:`point_derivatives`; g (3,), qd (6,).
+
+    Uses g . (z_a x X) = (g x z_a) . X, so the (6, 6, 6) tensor of scalars
+    M[a, b, c] = (g x z_a) . L2[b, c] is formed without the (6, 6, 6, 3) one,
+    then read at the sorted index triple.
+    """
+    gz = jnp.cross(g[None, :], z)  # (6, 3)
+    M = jnp.sum(gz[:, None, None, :] * L2[None, :, :, :], axis=-1)  # (6, 6, 6), valid for a <= b <= c
+    D3g = M[_IJK[0], _IJK[1], _IJK[2]]
+    return jnp.sum(D3g * qd[None, :, None], axis=1)
 
 
 def beam_origins_task(tool: ToolConfig = ToolConfig()):

@@ -67,6 +67,28 @@ def gradient(kind: str, params, x, y):
     return jnp.stack(jax.grad(lambda xx, yy: height(kind, params, xx, yy), argnums=(0, 1))(x, y))
 
 
+def height_jet(kind: str, params, x, y):
+    """s and its derivatives up to third order at (x, y), by nested AD.
+
+    Returns (s (), g (2,), H (2, 2), T (2, 2, 2)) with g_m = ds/dx_m,
+    H[m, l] = d^2 s / dx_m dx_l, T[m, l, k] = d^3 s / dx_m dx_l dx_k
+    (x_0 = x, x_1 = y).  The task Hessian needs T because the normal
+    (eq. 14) contains the gradient.
+    """
+    f = lambda xy: height(kind, params, xy[0], xy[1])  # noqa: E731
+
+    def grad_aux(xy):
+        val, g = jax.value_and_grad(f)(xy)
+        return g, (val, g)
+
+    def hess_aux(xy):
+        H, (val, g) = jax.jacfwd(grad_aux, has_aux=True)(xy)
+        return H, (val, g, H)
+
+    T, (val, g, H) = jax.jacfwd(hess_aux, has_aux=True)(jnp.stack([x, y]))
+    return val, g, H, T
+
+
 def normal(kind: str, params, x, y):
     """Unit normal pointing *into* the surface from above, n/|n| with
     n = (ds/dx, ds/dy, -1) (eq. 14)."""

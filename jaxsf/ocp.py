@@ -99,9 +99,19 @@ def stage_errors(st: OCPStatic, data: OCPData, X):
 
 def stage_errors_and_jacobians(st: OCPStatic, data: OCPData, X):
     """e(x_k) (N, 5) and de/dx (N, 5, 12) for every row of X."""
-    f = lambda x: tasks.task_errors_and_jacobian(  # noqa: E731
-        x, st.kind, data.surf, data.frame, data.task, st.robot, st.tool)
-    return jax.vmap(f)(X)
+    E, J, _ = stage_derivatives(st, data, X, curvature=False)
+    return E, J
+
+
+def stage_derivatives(st: OCPStatic, data: OCPData, X, curvature: bool = True):
+    """e(x_k) (N, 5), de/dx (N, 5, 12) and, with ``curvature``, the residual
+    curvature S_k = sum_i m_k w_i e_i Hess e_i(x_k) (N, 12, 12) (None without),
+    the second-order part of the Hessian of the stage cost / 2 (zero on
+    padding stages, mask m_k = 0)."""
+    def f(x, mk):
+        return tasks.task_derivatives(x, mk * data.task.weights, st.kind, data.surf, data.frame, data.task,
+                                      st.robot, st.tool, curvature=curvature)
+    return jax.vmap(f)(X, data.mask)
 
 
 def objective(st: OCPStatic, data: OCPData, U, X=None):

@@ -104,6 +104,7 @@ class _IPState(NamedTuple):
     sol: Solution
     E: jnp.ndarray  # (N, 5) task errors at X
     J: jnp.ndarray  # (N, 5, 12) their Jacobians
+    S: jnp.ndarray  # (N, 12, 12) residual curvature sum_i m w_i e_i Hess e_i at X (zeros for Gauss-Newton)
     kkt: jnp.ndarray
     stat: jnp.ndarray
     comp: jnp.ndarray
@@ -368,10 +369,19 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     sol0 = Solution(U0, X0, zinit(warm.zl_u, sl_u), zinit(warm.zu_u, su_u),
                     zinit(warm.zl_x, sl_x), zinit(warm.zu_x, su_x), mu0)
-    E0, J0 = ocp_mod.stage_errors_and_jacobians(st, data, X0)
+    exact = cfg.hessian == "exact"
+
+    def derivatives(X):
+        # Errors, Jacobians and (Newton) the residual curvature in one pass
+        # over the kinematics, at every new iterate: the next iteration's QP
+        # needs all three at the same X.
+        E, J, S = ocp_mod.stage_derivatives(st, data, X, curvature=exact)
+        return E, J, (S if exact else jnp.zeros((X.shape[0], NX, NX)))
+
+    E0, J0, S0 = derivatives(X0)
     kkt0, stat0, comp0 = _kkt(st.dt, data, c, sol0, E0, J0, 0.0, bnds)
     finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0)) & jnp.isfinite(kkt0)
-    state0 = _IPState(sol0, E0, J0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
+    state0 = _IPState(sol0, E0, J0, S0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
                       (kkt0 <= tol) | ~ok | ~finite0, jnp.asarray(False))
 
     def cond(s: _IPState):
@@ -391,15 +401,13 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         q = gx + m * (-mu / sl_x + mu / su_x)
         R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
         Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-        if cfg.hessian == "exact":
+        if exact:
             # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
             # Riccati pivots are the Schur complements of the reduced Hessian,
             # so a failed Cholesky (non-finite step) means it is not positive
             # definite: then the iteration takes no step and the next one
             # uses the Gauss-Newton Hessian (always positive definite).
-            S = jax.vmap(lambda x, we: ocp_mod.tasks.task_residual_curvature(
-                x, we, st.kind, data.surf, data.frame, data.task, st.robot, st.tool))(sol.X, m * w * E)
-            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * S
+            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
         dU, dX = riccati_solve(A, B, Q, q, R, r)
         step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
         dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
@@ -454,7 +462,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
         new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
                        zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
-        En, Jn = ocp_mod.stage_errors_and_jacobians(st, data, X)
+        En, Jn, Sn = derivatives(X)
         # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
         parts = _kkt_parts(st.dt, data, c, new, En, Jn, bnds)
         for _ in range(2):
@@ -468,7 +476,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         kkt, comp = _kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
                   & jnp.isfinite(kkt))
-        return _IPState(new, En, Jn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
+        return _IPState(new, En, Jn, Sn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
                         (kkt <= tol) | ~finite, ~step_ok & ~s.use_gn)
 
     s = jax.lax.while_loop(cond, body, state0)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from jaxsf import kinematics, models
@@ -88,54 +87,102 @@ def start_state(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig = Ex
     return jnp.concatenate([res.q, jnp.zeros(6)]), res.residual
 
 
-def task_errors_and_jacobian(x, kind: str, surf_params, frame: SurfaceFrame, task: TaskParams,
-                             robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
-    """e(x) (5,) and de/dx (5, 12), equal to ``jax.jacfwd(task_errors)`` but cheaper.
+def _mv(A, v):
+    """A @ v for tiny A (..., m, n), v (n,), as multiply-and-sum (see kinematics.small_matmul)."""
+    return jnp.sum(A * v, axis=-1)
 
-    e_1..e_4 depend on q only, and e_5 = r_y(q)^T J_p(q) qd - v_ref is linear in
-    qd, so one forward-mode pass with 6 tangents (over q) suffices:
-    de_5/dqd = r_y^T J_p, de_5/dq = d/dq (r_y^T J_p qd).
+
+def _outer_sum(a, b):
+    """a b^T + b a^T for a, b (6, 3) (rows: per-joint vectors), (6, 6)."""
+    ab = jnp.sum(a[:, None, :] * b[None, :, :], axis=-1)
+    return ab + ab.T
+
+
+def task_derivatives(x, wm, kind: str, surf_params, frame: SurfaceFrame, task: TaskParams,
+                     robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig(),
+                     curvature: bool = True):
+    """e(x) (5,), de/dx (5, 12) and, with ``curvature``, the residual curvature
+    S = sum_i we_i Hess_x e_i (12, 12) with we = wm * e(x), by the chain rule
+    through the joint-axis derivatives of the kinematics (one forward
+    kinematics, no nested AD over it).
+
+    Equal (to rounding) to ``jax.jacfwd(task_errors)`` and the Hessian of
+    sum_i we_i e_i with we held fixed (tests/test_task_derivatives.py), at a
+    fraction of the cost of nested AD through the kinematics.
+
+    Everything is in the surface frame: p the task origin, r_y, r_z its axes,
+    v = J_p(q) qd, and with y = (p, r_y, r_z, v) the errors are a function
+    phi(y) of few terms (module docstring).  Then
+        de/dq   = dphi/dy . dy/dq,
+        Hess_q  = sum_k dphi/dy_k Hess_q y_k + (dy/dq)^T Hess_y phi (dy/dq),
+    where the q-derivatives of p, r_y, r_z (and of v, which needs the third
+    derivative of p) come from :mod:`jaxsf.kinematics` (``point_derivatives``,
+    ``direction_derivatives``), and Hess_y phi has only the blocks
+    (p_xy, p_xy) (surface curvature, through s and the normal), (p_xy, r_z)
+    (normal gradient) and (r_y, v) (the product in e_5).  The qd-qd block is
+    zero (e_5 is linear in qd) and the q-qd block is
+    d/dq_i (we_5 r_y . dp/dq_j).
     """
     q, qd = x[:6], x[6:]
+    T, z_w, o_w = kinematics.joint_axes(q, robot, tool)
+    Rf = frame.R
+    z = z_w @ Rf  # rows Rf^T z_j: surface-frame axes
+    w = (T[:3, 3][None, :] - o_w) @ Rf  # p - o_j in the surface frame
+    p = frame.to_surface_point(T[:3, 3])
+    R = Rf.T @ T[:3, :3]
+    ry, rz = R[:, 1], R[:, 2]
+    if curvature:
+        Jp, D2p, L2 = kinematics.point_derivatives(z, w, order=3)
+    else:
+        Jp, D2p = kinematics.point_derivatives(z, w, order=2)
+    Jry, D2ry = kinematics.direction_derivatives(z, ry)
+    Jrz, D2rz = kinematics.direction_derivatives(z, rz)
+    v = jnp.sum(qd[:, None] * Jp, axis=0)
+    Jv = jnp.sum(qd[None, :, None] * D2p, axis=1)  # (6, 3): dv/dq_i
 
-    def g(qq):
-        T = kinematics.task_pose(qq, robot, tool)
-        p = frame.to_surface_point(T[:3, 3])
-        R = frame.R.T @ T[:3, :3]
-        s = models.height(kind, surf_params, p[0], p[1])
-        n = models.normal(kind, surf_params, p[0], p[1])
-        ry_w = T[:3, 1]
-        v_w = kinematics.task_velocity(qq, qd, robot, tool)
-        e = jnp.stack([s - p[2], n @ R[:, 2] - 1.0, R[0, 1], p[0] - task.x_ref, ry_w @ v_w - task.v_ref])
-        return (e, T[:3, 3]), (e, ry_w)
+    # Surface: height, normal n = (g, -1)/rho and dn/dg (3, 2).
+    s, g, Hs, Ts = models.height_jet(kind, surf_params, p[0], p[1])
+    rho = jnp.sqrt(1.0 + g @ g)
+    n = jnp.concatenate([g, -jnp.ones(1)]) / rho
+    dn_dg = jnp.concatenate([jnp.eye(2) / rho - jnp.outer(g, g) / rho ** 3, g[None, :] / rho ** 3], axis=0)
+    Dn = jnp.sum(dn_dg[:, :, None] * Hs[None, :, :], axis=1)  # (3, 2): dn/dp_xy
 
-    (Je, Jp), (e, ry_w) = jax.jacfwd(g, has_aux=True)(q)
-    de5_dqd = ry_w @ Jp
-    J = jnp.concatenate([Je, jnp.zeros((5, 6)).at[4].set(de5_dqd)], axis=1)
-    return e, J
+    e = jnp.stack([s - p[2], n @ rz - 1.0, ry[0], p[0] - task.x_ref, ry @ v - task.v_ref])
+    Jxy = Jp[:, :2]
+    dn = jnp.sum(Jxy[:, None, :] * Dn[None, :, :], axis=-1)  # (6, 3): dn/dq_j
+    de_dq = jnp.stack([
+        _mv(Jxy, g) - Jp[:, 2],
+        _mv(dn, rz) + _mv(Jrz, n),
+        Jry[:, 0],
+        Jp[:, 0],
+        _mv(Jry, v) + _mv(Jv, ry),
+    ])
+    de5_dqd = _mv(Jp, ry)
+    J = jnp.concatenate([de_dq, jnp.zeros((5, 6)).at[4].set(de5_dqd)], axis=1)
+    if not curvature:
+        return e, J, None
 
-
-def task_residual_curvature(x, we, kind: str, surf_params, frame: SurfaceFrame, task: TaskParams,
-                            robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig()):
-    """S = sum_i we_i Hess_x e_i(x), (12, 12), the second-order part of the
-    Hessian of sum_i w_i e_i^2 / 2 when ``we = w * e`` (held fixed).
-
-    Uses the structure of the errors: e_1..e_4 depend on q only and e_5 is
-    linear in qd, so the qd-qd block is zero, the q-q block is the Hessian of
-    psi(q) = sum_i we_i e_i(q, qd) and the q-qd block is d/dq (we_5 r_y^T J_p).
-    """
-    q, qd = x[:6], x[6:]
-
-    def psi(qq):
-        return jnp.sum(we * task_errors(jnp.concatenate([qq, qd]), kind, surf_params, frame, task, robot, tool))
-
-    Hqq = jax.jacfwd(jax.grad(psi))(q)
-
-    def de5_dqd(qq):
-        T = kinematics.task_pose(qq, robot, tool)
-        Jp = jax.jacfwd(lambda q3: kinematics.task_position(q3, robot, tool))(qq)
-        return we[4] * (T[:3, 1] @ Jp)
-
-    C = jax.jacfwd(de5_dqd)(q)  # C[j, i] = d/dq_i (we_5 de_5/dqd_j)
-    Z = jnp.zeros((6, 6))
-    return jnp.block([[0.5 * (Hqq + Hqq.T), C.T], [C, Z]])
+    we = wm * e
+    # Hess_{p_xy} of n . r_z (r_z fixed): H_s h_gg H_s + sum_m h_g[m] T[m], with
+    # h(g) = (g . r - r_z[2]) / rho, r = r_z[:2].
+    r2 = rz[:2]
+    a = g @ r2 - rz[2]
+    h_g = r2 / rho - a * g / rho ** 3
+    rg = jnp.outer(r2, g)
+    h_gg = -(rg + rg.T) / rho ** 3 - a * jnp.eye(2) / rho ** 3 + 3.0 * a * jnp.outer(g, g) / rho ** 5
+    Hn = Hs @ h_gg @ Hs + jnp.sum(h_g[:, None, None] * Ts, axis=0)
+    Hxy = we[0] * Hs + we[1] * Hn  # Hess_{p_xy, p_xy} phi
+    # First-order coefficients dphi/dy.
+    gn = Dn.T @ rz  # d(n . r_z)/dp_xy
+    gp = jnp.stack([we[0] * g[0] + we[1] * gn[0] + we[3], we[0] * g[1] + we[1] * gn[1], -we[0]])
+    gry = we[4] * v + jnp.zeros(3).at[0].set(we[2])
+    grz = we[1] * n
+    gv = we[4] * ry
+    JxyH = jnp.sum(Jxy[:, :, None] * Hxy[None, :, :], axis=1)  # (6, 2)
+    Hqq = (_mv(D2p, gp) + _mv(D2ry, gry) + _mv(D2rz, grz)
+           + kinematics.third_derivative_contracted(z, L2, gv, qd)
+           + jnp.sum(JxyH[:, None, :] * Jxy[None, :, :], axis=-1)
+           + we[1] * _outer_sum(dn, Jrz) + we[4] * _outer_sum(Jry, Jv))
+    C = we[4] * (jnp.sum(Jry[:, None, :] * Jp[None, :, :], axis=-1) + _mv(D2p, ry))  # C[i, j] = d/dq_i (we_5 de5/dqd_j)
+    S = jnp.block([[0.5 * (Hqq + Hqq.T), C], [C.T, jnp.zeros((6, 6))]])
+    return e, J, S
