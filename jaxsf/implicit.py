@@ -80,7 +80,6 @@ def adjoint(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution, 
     true-Hessian system was used (False: it was not positive definite on the
     dynamics' null space, and the Gauss-Newton one was used).  ``hessian``
     "gauss_newton" forces the latter (for comparisons)."""
-    A, B = ocp_mod.dynamics_matrices(st.dt)
     c = cfg.obj_scale * st.dt
     m = data.mask[:, None]
     act = m > 0
@@ -101,10 +100,10 @@ def adjoint(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution, 
 
     Sig = jax.vmap(jnp.diag)(sig_x)
     Q_gn = H_gn + Sig
-    dU_gn, dX_gn = solver.riccati_solve(A, B, Q_gn, -X_bar, R, -U_bar)
+    dU_gn, dX_gn = solver.riccati_solve(st.dt, Q_gn, -X_bar, R, -U_bar)
     if hessian == "exact":
         Q_ex = jax.vmap(stage_hess)(sol.X, data.mask) + Sig
-        dU_ex, dX_ex = solver.riccati_solve(A, B, Q_ex, -X_bar, R, -U_bar)
+        dU_ex, dX_ex = solver.riccati_solve(st.dt, Q_ex, -X_bar, R, -U_bar)
         ok = jnp.all(jnp.isfinite(dU_ex)) & jnp.all(jnp.isfinite(dX_ex))
     elif hessian == "gauss_newton":
         Q_ex, dU_ex, dX_ex, ok = Q_gn, dU_gn, dX_gn, jnp.asarray(False)

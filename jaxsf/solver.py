@@ -188,30 +188,44 @@ def chol_solve_small(H, rhs):
     return jnp.stack(x)
 
 
-def riccati_solve(A, B, Q, q, R, r):
+def riccati_solve(dt: float, Q, q, R, r):
     """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
-    s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0.
+    s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0,
+
+    for the double integrator of :func:`jaxsf.ocp.dynamics_matrices`,
+    A = [[I, dt I], [0, I]], B = [[h I], [dt I]] with h = dt^2/2.  The
+    products with A and B are written as block sums (B^T P = h P_q + dt P_qd
+    for the row blocks P_q, P_qd of P, M A = [M_q, dt M_q + M_qd] for the
+    column blocks of M, A^T M likewise on rows): on the CPU a dot of a
+    12 x 12 matrix costs more than the fused slices and adds, and the
+    Riccati recursion is sequential, so these dots were most of its time.
 
     Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6) diagonal, r (N, 6) for
     u_0..u_{N-1}.  Returns dU (N, 6), dX (N, 12).
     """
-    N = R.shape[0]
+    h = 0.5 * dt * dt
     Qprev = jnp.concatenate([jnp.zeros((1, NX, NX)), Q[:-1]], axis=0)  # Q_{k} paired with u_k
     qprev = jnp.concatenate([jnp.zeros((1, NX)), q[:-1]], axis=0)
+
+    def right_A(M):  # M A, M (m, 12)
+        return jnp.concatenate([M[:, :NU], dt * M[:, :NU] + M[:, NU:]], axis=1)
+
+    def left_At(M):  # A^T M, M (12, ...)
+        return jnp.concatenate([M[:NU], dt * M[:NU] + M[NU:]], axis=0)
 
     def back(carry, xs):
         P, p = carry
         Rk, rk, Qk, qk = xs
-        BtP = B.T @ P
-        H = BtP @ B + jnp.diag(Rk)
-        G = BtP @ A
-        g = rk + B.T @ p
+        BtP = h * P[:NU] + dt * P[NU:]  # (6, 12)
+        H = h * BtP[:, :NU] + dt * BtP[:, NU:] + jnp.diag(Rk)  # B^T P B + R
+        G = right_A(BtP)  # B^T P A
+        g = rk + h * p[:NU] + dt * p[NU:]  # r + B^T p
         sol = chol_solve_small(H, jnp.concatenate([G, g[:, None]], axis=1))
         K, kff = -sol[:, :NX], -sol[:, NX]
-        P_new = Qk + A.T @ P @ A + G.T @ K
+        P_new = Qk + right_A(left_At(P)) + G.T @ K
         P_new = 0.5 * (P_new + P_new.T)
-        p_new = qk + A.T @ p + G.T @ kff
+        p_new = qk + left_At(p) + G.T @ kff
         return (P_new, p_new), (K, kff)
 
     _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True)
@@ -219,11 +233,10 @@ def riccati_solve(A, B, Q, q, R, r):
     def fwd(dx, xs):
         Kk, kk = xs
         du = Kk @ dx + kk
-        dxn = A @ dx + B @ du
+        dxn = jnp.concatenate([dx[:NU] + dt * dx[NU:] + h * du, dx[NU:] + dt * du])  # A dx + B du
         return dxn, (du, dxn)
 
     _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff))
-    del N
     return dU, dX
 
 
@@ -344,7 +357,6 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
       (solution, status, stats): :class:`Solution`, int status code
       (CONVERGED, MAX_ITER, NONFINITE, INFEASIBLE_START), :class:`Stats`.
     """
-    A, B = ocp_mod.dynamics_matrices(st.dt)
     bnds = ocp_mod.bounds(st.robot)
     c = cfg.obj_scale * st.dt
     tol = cfg.tol
@@ -408,7 +420,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             # definite: then the iteration takes no step and the next one
             # uses the Gauss-Newton Hessian (always positive definite).
             Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
-        dU, dX = riccati_solve(A, B, Q, q, R, r)
+        dU, dX = riccati_solve(st.dt, Q, q, R, r)
         step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
         dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
         # Fraction to boundary (primal and dual separately), active stages only.
