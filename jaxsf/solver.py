@@ -104,6 +104,7 @@ class _IPState(NamedTuple):
     sol: Solution
     E: jnp.ndarray  # (N, 5) task errors at X
     J: jnp.ndarray  # (N, 5, 12) their Jacobians
+    S: jnp.ndarray  # (N, 12, 12) residual curvature sum_i m w_i e_i Hess e_i at X (zeros for Gauss-Newton)
     kkt: jnp.ndarray
     stat: jnp.ndarray
     comp: jnp.ndarray
@@ -187,31 +188,46 @@ def chol_solve_small(H, rhs):
     return jnp.stack(x)
 
 
-def riccati_solve(A, B, Q, q, R, r, unroll: int = 1):
+def riccati_solve(dt: float, Q, q, R, r, unroll: int = 1):
     """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
-    s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0.
+    s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0,
+
+    for the double integrator of :func:`jaxsf.ocp.dynamics_matrices`,
+    A = [[I, dt I], [0, I]], B = [[h I], [dt I]] with h = dt^2/2.  The
+    products with A and B are written as block sums (B^T P = h P_q + dt P_qd
+    for the row blocks P_q, P_qd of P, M A = [M_q, dt M_q + M_qd] for the
+    column blocks of M, A^T M likewise on rows): on the CPU a dot of a
+    12 x 12 matrix costs more than the fused slices and adds, and the
+    Riccati recursion is sequential, so these dots were most of its time.
 
     Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6) diagonal, r (N, 6) for
     u_0..u_{N-1}.  ``unroll`` (static): stages per scan iteration (speed
     only).  Returns dU (N, 6), dX (N, 12).
     """
     N = R.shape[0]
+    h = 0.5 * dt * dt
     Qprev = jnp.concatenate([jnp.zeros((1, NX, NX)), Q[:-1]], axis=0)  # Q_{k} paired with u_k
     qprev = jnp.concatenate([jnp.zeros((1, NX)), q[:-1]], axis=0)
+
+    def right_A(M):  # M A, M (m, 12)
+        return jnp.concatenate([M[:, :NU], dt * M[:, :NU] + M[:, NU:]], axis=1)
+
+    def left_At(M):  # A^T M, M (12, ...)
+        return jnp.concatenate([M[:NU], dt * M[:NU] + M[NU:]], axis=0)
 
     def back(carry, xs):
         P, p = carry
         Rk, rk, Qk, qk = xs
-        BtP = B.T @ P
-        H = BtP @ B + jnp.diag(Rk)
-        G = BtP @ A
-        g = rk + B.T @ p
+        BtP = h * P[:NU] + dt * P[NU:]  # (6, 12)
+        H = h * BtP[:, :NU] + dt * BtP[:, NU:] + jnp.diag(Rk)  # B^T P B + R
+        G = right_A(BtP)  # B^T P A
+        g = rk + h * p[:NU] + dt * p[NU:]  # r + B^T p
         sol = chol_solve_small(H, jnp.concatenate([G, g[:, None]], axis=1))
         K, kff = -sol[:, :NX], -sol[:, NX]
-        P_new = Qk + A.T @ P @ A + G.T @ K
+        P_new = Qk + right_A(left_At(P)) + G.T @ K
         P_new = 0.5 * (P_new + P_new.T)
-        p_new = qk + A.T @ p + G.T @ kff
+        p_new = qk + left_At(p) + G.T @ kff
         return (P_new, p_new), (K, kff)
 
     _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True,
@@ -220,7 +236,7 @@ def riccati_solve(A, B, Q, q, R, r, unroll: int = 1):
     def fwd(dx, xs):
         Kk, kk = xs
         du = Kk @ dx + kk
-        dxn = A @ dx + B @ du
+        dxn = jnp.concatenate([dx[:NU] + dt * dx[NU:] + h * du, dx[NU:] + dt * du])  # A dx + B du
         return dxn, (du, dxn)
 
     _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff), unroll=min(unroll, N))
@@ -344,7 +360,6 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
       (solution, status, stats): :class:`Solution`, int status code
       (CONVERGED, MAX_ITER, NONFINITE, INFEASIBLE_START), :class:`Stats`.
     """
-    A, B = ocp_mod.dynamics_matrices(st.dt)
     bnds = ocp_mod.bounds(st.robot)
     c = cfg.obj_scale * st.dt
     tol = cfg.tol
@@ -369,10 +384,19 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     sol0 = Solution(U0, X0, zinit(warm.zl_u, sl_u), zinit(warm.zu_u, su_u),
                     zinit(warm.zl_x, sl_x), zinit(warm.zu_x, su_x), mu0)
-    E0, J0 = ocp_mod.stage_errors_and_jacobians(st, data, X0)
+    exact = cfg.hessian == "exact"
+
+    def derivatives(X):
+        # Errors, Jacobians and (Newton) the residual curvature in one pass
+        # over the kinematics, at every new iterate: the next iteration's QP
+        # needs all three at the same X.
+        E, J, S = ocp_mod.stage_derivatives(st, data, X, curvature=exact)
+        return E, J, (S if exact else jnp.zeros((X.shape[0], NX, NX)))
+
+    E0, J0, S0 = derivatives(X0)
     kkt0, stat0, comp0 = _kkt(st.dt, data, c, sol0, E0, J0, 0.0, bnds)
     finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0)) & jnp.isfinite(kkt0)
-    state0 = _IPState(sol0, E0, J0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
+    state0 = _IPState(sol0, E0, J0, S0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
                       (kkt0 <= tol) | ~ok | ~finite0, jnp.asarray(False))
 
     def cond(s: _IPState):
@@ -392,16 +416,14 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         q = gx + m * (-mu / sl_x + mu / su_x)
         R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
         Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-        if cfg.hessian == "exact":
+        if exact:
             # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
             # Riccati pivots are the Schur complements of the reduced Hessian,
             # so a failed Cholesky (non-finite step) means it is not positive
             # definite: then the iteration takes no step and the next one
             # uses the Gauss-Newton Hessian (always positive definite).
-            S = jax.vmap(lambda x, we: ocp_mod.tasks.task_residual_curvature(
-                x, we, st.kind, data.surf, data.frame, data.task, st.robot, st.tool))(sol.X, m * w * E)
-            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * S
-        dU, dX = riccati_solve(A, B, Q, q, R, r, unroll=cfg.unroll)
+            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
+        dU, dX = riccati_solve(st.dt, Q, q, R, r, unroll=cfg.unroll)
         step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
         dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
         # Fraction to boundary (primal and dual separately), active stages only.
@@ -455,7 +477,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
         new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
                        zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
-        En, Jn = ocp_mod.stage_errors_and_jacobians(st, data, X)
+        En, Jn, Sn = derivatives(X)
         # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
         parts = _kkt_parts(st.dt, data, c, new, En, Jn, bnds)
         for _ in range(2):
@@ -469,7 +491,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         kkt, comp = _kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
                   & jnp.isfinite(kkt))
-        return _IPState(new, En, Jn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
+        return _IPState(new, En, Jn, Sn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
                         (kkt <= tol) | ~finite, ~step_ok & ~s.use_gn)
 
     s = jax.lax.while_loop(cond, body, state0)
