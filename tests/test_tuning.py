@@ -6,6 +6,7 @@ loop (minutes on a shared CPU) and are marked slow.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -107,14 +108,22 @@ def test_implicit_values_and_constants():
 
 # --------------------------------------------------------------- closed loop vs finite differences
 
-def _fd_check(kind, n_steps=30, horizon=5, h=1e-3, rtol=1e-4):
+def _fd_check(kind, n_steps=30, horizon=5, h=1e-3, tol=1e-12, lam=None):
     """Central differences in the log-parameters, step h, vs jax.grad of J.
-    The MPC is converged to the SPEC tolerance (1e-9 on the 1e4-scaled cost);
-    h = 1e-3 keeps the truncation error (h^2 J''' ~ 1e-6 relative) below the
-    tolerance and the rounding/solver noise (~1e-13 / 1e-3) far below it."""
-    static = sim.LoopStatic(kind, horizon, CFG)
-    runs = tuning.make_runs([100], CFG, horizon)
-    th0 = tuning.initial_params(CFG, kind)
+
+    The MPC is converged to ``tol`` = 1e-12 (SPEC: 1e-9) on the 1e4-scaled
+    cost: at 1e-9 the solver's stopping noise in J (~1e-13 absolute) is of the
+    size of h times the smallest gradient entries (log w_2: 2e-9), measured
+    1.1e-3 relative there against 1.3e-6 at 1e-12.  h = 1e-3 keeps the
+    truncation error (h^2 times the third derivative) far below 1e-4 relative;
+    larger h crosses active-set changes of the loop (h = 1e-2: log w_1 off by
+    3 %).  ``lam`` overrides lambda in both the MPC and J (Table I: 1e-9)."""
+    cfg = CFG.replace(mpc=dataclasses.replace(CFG.mpc, tol=tol, max_iter=100))
+    if lam is not None:
+        cfg = cfg.replace(task=dataclasses.replace(cfg.task, lam=lam))
+    static = sim.LoopStatic(kind, horizon, cfg)
+    runs = tuning.make_runs([100], cfg, horizon)
+    th0 = tuning.initial_params(cfg, kind)
     val, g, _ = tuning.batch_value_and_grad_fn(static, n_steps)(th0, runs)
     f = tuning.batch_cost_fn(static, n_steps)
     flat, unravel = ravel_pytree(th0)
@@ -126,15 +135,30 @@ def _fd_check(kind, n_steps=30, horizon=5, h=1e-3, rtol=1e-4):
     return np.asarray(gflat), fd
 
 
+# Order of the flattened TuneParams: log w_1..w_5, log lambda, log mu.
+_LOG_LAM = 5
+_ALL_BUT_LAMBDA = [0, 1, 2, 3, 4, 6]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["quadratic", "ground_truth"])
 def test_closed_loop_gradient_matches_finite_differences(kind):
-    """Every tuned parameter (log w_1..w_5, log lambda, log mu) on a 30-step
-    loop, to 1e-4 relative (mu has no effect for the ground truth: both 0)."""
+    """Every tuned parameter but lambda (log w_1..w_5, log mu) on a 30-step
+    loop with Table I's lambda = 1e-9, each to 1e-4 relative, no floor (mu has
+    no effect for the ground truth: both exactly 0).  lambda itself is checked
+    where J resolves it (next test): at 1e-9 its entry is 1e-7 of the largest
+    (1e-11 absolute), below what differences of J can resolve (measured 4 %)."""
     g, fd = _fd_check(kind)
-    scale = np.max(np.abs(fd))
-    for i in range(g.size):
-        assert abs(g[i] - fd[i]) <= 1e-4 * max(abs(fd[i]), 1e-3 * scale), (i, g[i], fd[i])
+    for i in _ALL_BUT_LAMBDA:
+        assert abs(g[i] - fd[i]) <= 1e-4 * abs(fd[i]) or g[i] == fd[i] == 0.0, (i, g[i], fd[i])
+
+
+@pytest.mark.slow
+def test_closed_loop_gradient_in_lambda_matches_finite_differences():
+    """log lambda to 1e-4 relative on the 30-step quadratic loop at lambda =
+    1e-4, where the input penalty shapes the loop (measured 1.0e-6)."""
+    g, fd = _fd_check("quadratic", lam=1e-4)
+    assert abs(g[_LOG_LAM] - fd[_LOG_LAM]) <= 1e-4 * abs(fd[_LOG_LAM]), (g[_LOG_LAM], fd[_LOG_LAM])
 
 
 # --------------------------------------------------------------- Adam
