@@ -290,7 +290,8 @@ def plant_comparison(ideal: Sequence[Dict], dynamic: Sequence[Dict], torque_limi
         Ji = np.array([idl[(m, n, s)]["J"] for s in seeds])
         Jd = np.array([dyn[(m, n, s)]["J"] for s in seeds])
         tau = np.array([[np.nan if v is None else v for v in dyn[(m, n, s)]["peak_torque"]] for s in seeds], float)
-        peak = np.nanmax(tau, axis=0)
+        # A joint without any torque record (plants that report none) stays NaN.
+        peak = np.array([np.nanmax(c) if np.any(np.isfinite(c)) else np.nan for c in tau.T])
         row = dict(model=m, horizon=n, n_runs=len(seeds), J_ideal_median=float(np.median(Ji)),
                    J_dynamic_median=float(np.median(Jd)), dyn_over_ideal_median=float(np.median(Jd / Ji)),
                    dyn_over_ideal_min=float(np.min(Jd / Ji)), dyn_over_ideal_max=float(np.max(Jd / Ji)),
