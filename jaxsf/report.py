@@ -263,6 +263,15 @@ def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: fl
     plt.close(fig)
 
 
+def device_memory() -> Dict[str, int]:
+    """{"peak_bytes_in_use", "bytes_limit"} of the first JAX device, as its
+    allocator reports them (GPU); {} where it reports none (CPU)."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    return {k: int(stats[k]) for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
+
+
 def ensure_dir(path: str) -> str:
     os.makedirs(path, exist_ok=True)
     return path

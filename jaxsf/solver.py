@@ -404,8 +404,8 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     def body(s: _IPState):
         sol, E, J = s.sol, s.E, s.J
-        mu = sol.mu
         sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
+        mu = sol.mu
         w = data.task.weights
         # Barrier QP data (primal-dual Hessian, barrier gradient); padding
         # stages get R = 1 and no gradient, so their steps are exactly zero.

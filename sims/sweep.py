@@ -77,15 +77,6 @@ def configs(args, amplitude=None):
     return cfg, sweep
 
 
-def _device_memory() -> dict:
-    """Peak memory of the first device as JAX's allocator reports it (GPU), else {}."""
-    import jax
-
-    stats = jax.devices()[0].memory_stats() or {}
-    out = {k: int(stats[k]) for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
-    return {f"device_{k}": v for k, v in out.items()}
-
-
 def _plant_name(s: str) -> str:
     return s.replace("-", "_")
 
@@ -139,7 +130,8 @@ def one_sweep(args, cfg, sweep, out):
     meta = {"computed_runs": res.computed, "wall_s": res.wall_s, "first_call_s": res.compile_s,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": args.strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
-            "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll, **_device_memory()}
+            "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
+            **{f"device_{k}": v for k, v in report.device_memory().items()}}
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))

@@ -48,7 +48,7 @@ def parse_args(argv=None):
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop Adam once this much wall time is spent (the iterations done are recorded)")
     p.add_argument("--unroll", type=int, default=1,
-                   help="Riccati stages per scan iteration (MPCConfig.unroll; speed only, e.g. 50 on a GPU)")
+                   help="Riccati stages per scan iteration (MPCConfig.unroll; speed only)")
     p.add_argument("--out", default="out/tune")
     return p.parse_args(argv)
 
@@ -74,8 +74,9 @@ def plot_curve(history, path, title):
 
 
 def _device_peak() -> str:
-    stats = jax.devices()[0].memory_stats() or {}
-    peak = stats.get("peak_bytes_in_use")
+    from jaxsf.report import device_memory
+
+    peak = device_memory().get("peak_bytes_in_use")
     return "" if peak is None else f", peak device memory {peak / 2**20:.0f} MiB"
 
 
