@@ -177,6 +177,9 @@ class TaskConfig:
         _finite("v_ref", self.v_ref)
 
 
+KKT_SOLVERS = ("riccati", "condensed")
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """OCP (eq. 19) and solver settings.
@@ -200,9 +203,16 @@ class MPCConfig:
     # Measured on one H100 (270 OCPs, N = 50): unroll 50 was slower than 1
     # (0.166 vs 0.153 s per batch) and compiled 2.4x longer, hence default 1.
     unroll: int = 1
+    # Linear solver of the barrier QP: "riccati" (O(N) sequential stages; the
+    # fastest on a CPU) or "condensed" (states eliminated, dense Cholesky of
+    # the 6N x 6N reduced Hessian; O(N^3) flops but no sequential loop, for
+    # GPUs).  Same step up to round-off (jaxsf.solver.condensed_solve).
+    kkt_solver: str = "riccati"
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
+        if not isinstance(self.kkt_solver, str) or self.kkt_solver not in KKT_SOLVERS:
+            raise ValueError(f"kkt_solver must be one of {KKT_SOLVERS}, got {self.kkt_solver!r}")
         _int_in("unroll", self.unroll, 1, 10000)
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)

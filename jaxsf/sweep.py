@@ -132,30 +132,55 @@ def _sharded(fn):
     return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
 
+def batched(fn, lanes: int = 0):
+    """Batch an unbatched ``fn`` over the leading axis of every argument.
+
+    ``lanes`` = 0: one ``vmap`` over the whole batch (a GPU: every run's
+    solver loop in one vectorised kernel sequence).  ``lanes`` = k >= 1:
+    ``lax.map`` over the runs, k of them vmapped side by side (k = 1: one
+    run after another, each the unbatched program).  On a CPU the
+    sequential form is the fast one: a vmapped while loop runs until the
+    slowest lane converges and the batched ops vectorise poorly (measured
+    in the module docstring of :mod:`sims.sweep`).
+    """
+    if not lanes:
+        return jax.vmap(fn)
+
+    def mapped(*xs):
+        return jax.lax.map(lambda a: fn(*a), xs, batch_size=lanes if lanes > 1 else None)
+
+    return mapped
+
+
+def default_lanes() -> int:
+    """0 (vmap the whole batch) on accelerators, 1 (run by run) on CPUs."""
+    return 1 if jax.default_backend() == "cpu" else 0
+
+
 @functools.lru_cache(maxsize=16)
-def make_init(groups: Tuple[Group, ...]):
+def make_init(groups: Tuple[Group, ...], lanes: int = 0):
     """jitted (runs per group) -> (LoopState per group), all groups in one call."""
     statics = tuple(g.static for g in groups)
 
     def init(runs):
-        return tuple(_sharded(jax.vmap(lambda r, st=st: sim.loop_init(st, r)))(rs)
+        return tuple(_sharded(batched(lambda r, st=st: sim.loop_init(st, r), lanes))(rs)
                      for st, rs in zip(statics, runs))
 
     return jax.jit(init)
 
 
 @functools.lru_cache(maxsize=16)
-def make_advance(groups: Tuple[Group, ...], n_steps: int):
-    """jitted (runs, states) -> (states, logs), ``n_steps`` steps for every run of every group."""
+def make_advance(groups: Tuple[Group, ...], n_steps: int, lanes: int = 0):
+    """jitted (runs, states) -> (states, logs), ``n_steps`` steps for every
+    run of every group; ``lanes`` as in :func:`batched`."""
     statics = tuple(g.static for g in groups)
 
     def advance(runs, states):
         out = []
         for st, rs, ss in zip(statics, runs, states):
-            f = _sharded(jax.vmap(lambda r, s, st=st: sim.loop_advance(st, r, s, n_steps)))
-            s2, logs = f(rs, ss)
+            f = _sharded(batched(lambda r, s, st=st: sim.loop_advance(st, r, s, n_steps), lanes))
             # The scan stacks steps on axis 1 (after the batch axis).
-            out.append((s2, logs))
+            out.append(f(rs, ss))
         return tuple(o[0] for o in out), tuple(o[1] for o in out)
 
     return jax.jit(advance)
@@ -371,7 +396,8 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
 
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
-              save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact") -> SweepResult:
+              save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact",
+              lanes: int | None = None) -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -381,6 +407,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     ``out_dir/runs`` (never recomputed).  Returns the records of all runs.
     ``max_chunks`` stops after that many chunks (leaving the checkpoint), as
     an interruption would; the records of unfinished runs are then absent.
+    ``lanes``: runs vmapped side by side per device (see :func:`batched`);
+    None: :func:`default_lanes` (1 on a CPU, all on an accelerator).
     """
     import time
 
@@ -389,6 +417,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     n_steps = cfg.sim.n_steps
     if not isinstance(chunk_steps, int) or chunk_steps < 1:
         raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+    lanes = default_lanes() if lanes is None else lanes
+    if not isinstance(lanes, int) or isinstance(lanes, bool) or lanes < 0:
+        raise ValueError(f"lanes must be an integer >= 0 (0: vmap all runs), got {lanes!r}")
     chunk = min(chunk_steps, n_steps)
     while n_steps % chunk:
         chunk -= 1
@@ -407,19 +438,17 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     computed = 0
     if groups:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
-        init_fn = make_init(tuple(groups))
-        adv_fn = make_advance(tuple(groups), chunk)
         ck_path = os.path.join(out_dir, "checkpoint.npz")
-        ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk))
+        ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk)
+                                   + f"lanes{lanes}")
         t_c = time.perf_counter()
-        states = init_fn(runs)
-        jax.block_until_ready(states)
+        states, adv_fn, logs_shape = _programs(tuple(groups), runs, chunk, lanes)
         logs = None
         steps_done = 0
         meta = peek_checkpoint(ck_path)
         sd = meta.get("steps_done") if meta else None
         if meta and meta.get("fingerprint") == ck_fp and type(sd) is int and 0 < sd < n_steps:
-            steps_done, tree, msg = _load_full_checkpoint(ck_path, ck_fp, states, adv_fn, runs,
+            steps_done, tree, msg = _load_full_checkpoint(ck_path, ck_fp, states, logs_shape,
                                                           int(meta["steps_done"]))
             if tree is not None:
                 states, logs = tree
@@ -464,6 +493,48 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems)
 
 
+def compile_parallel(jobs, workers: int | None = None):
+    """Compile ``[(jitted fn, args)]`` ahead of time, several at once.
+
+    XLA compiles with the GIL released, so threads overlap the compilations
+    of independent programs (one per group: on a CPU the sweep's
+    compilation is most of a cold start).  Uses the persistent compilation
+    cache like any jit.  Returns the compiled executables in job order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = workers or os.cpu_count() or 1
+    if len(jobs) == 1 or workers == 1:
+        return [f.lower(*a).compile() for f, a in jobs]
+    with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
+        return list(ex.map(lambda fa: fa[0].lower(*fa[1]).compile(), jobs))
+
+
+def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):
+    """One program per group (init and advance), compiled in parallel.
+
+    Returns (initial states per group, advance(runs, states) -> (states,
+    logs) over all groups, shapes of one chunk's logs).  Groups are
+    independent, so separate programs give the same results as one program
+    holding all of them, and compile in parallel instead of as one large
+    module (27 groups in one module: XLA:CPU warned "very slow compile").
+    """
+    inits = [make_init((g,), lanes) for g in groups]
+    advs = [make_advance((g,), chunk, lanes) for g in groups]
+    init_c = compile_parallel([(f, ((r,),)) for f, r in zip(inits, runs)])
+    states = tuple(c((r,))[0] for c, r in zip(init_c, runs))
+    jobs = [(f, ((r,), (s,))) for f, r, s in zip(advs, runs, states)]
+    adv_c = compile_parallel(jobs)
+    logs_shape = tuple(jax.eval_shape(f, *a)[1][0] for f, a in jobs)
+
+    def advance(runs, states):
+        out = [c((r,), (s,)) for c, r, s in zip(adv_c, runs, states)]
+        return tuple(o[0][0] for o in out), tuple(o[1][0] for o in out)
+
+    jax.block_until_ready(states)
+    return states, advance, logs_shape
+
+
 def peek_checkpoint(path: str):
     """The metadata of a checkpoint, {} if unreadable, None if absent."""
     if not os.path.exists(path):
@@ -476,9 +547,9 @@ def peek_checkpoint(path: str):
     return meta if isinstance(meta, dict) else {}
 
 
-def _load_full_checkpoint(path, fp, states, adv_fn, runs, steps_done):
-    """Reload (states, logs) whose log leaves have ``steps_done`` steps."""
-    logs_shape = jax.eval_shape(adv_fn, runs, states)[1]
+def _load_full_checkpoint(path, fp, states, logs_shape, steps_done):
+    """Reload (states, logs) whose log leaves have ``steps_done`` steps
+    (``logs_shape``: the shapes of one chunk's logs)."""
 
     def grow(sds):
         shape = list(sds.shape)

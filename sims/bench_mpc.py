@@ -52,6 +52,7 @@ from jaxsf import solver, surfaces  # noqa: E402
 from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig  # noqa: E402
 from jaxsf.simulation import LoopStatic, make_run  # noqa: E402
 from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack  # noqa: E402
+from sims.common import add_solver_options, apply_solver_options  # noqa: E402
 
 
 def machine() -> dict:
@@ -216,12 +217,11 @@ def main(argv=None):
     ap.add_argument("--batch-only", action="store_true",
                     help="only the batched throughput (no FATROP, no casadi needed; e.g. on a GPU)")
     ap.add_argument("--batch-models", nargs="*", default=None, help="models for the throughput (default: first of --models)")
-    ap.add_argument("--unroll", type=int, default=1,
-                    help="Riccati stages per scan iteration (MPCConfig.unroll; speed only)")
+    add_solver_options(ap)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = ExperimentConfig()
-    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=args.unroll))
+    cfg = apply_solver_options(cfg, args)
     args.loop_steps = args.loop_steps or cfg.sim.n_steps
     rt_models = args.models if args.rt_models is None else args.rt_models
     rt_horizons = args.horizons if args.rt_horizons is None else args.rt_horizons

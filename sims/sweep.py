@@ -19,6 +19,10 @@ import time
 
 import numpy as np
 
+from sims.common import add_solver_options, apply_solver_options, use_all_cpu_cores
+
+use_all_cpu_cores()  # before jax is imported
+
 
 def _parse(argv):
     from jaxsf.config import HORIZONS, MODEL_KINDS
@@ -43,8 +47,10 @@ def _parse(argv):
     p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
     p.add_argument("--bench", default=None, help="timing JSON of sims.bench_mpc for Fig. 6 and claim 5")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
-    p.add_argument("--unroll", type=int, default=None,
-                   help="Riccati stages per scan iteration (MPCConfig.unroll, default 1; speed only)")
+    add_solver_options(p)
+    p.add_argument("--lanes", type=int, default=None,
+                   help="runs vmapped side by side per device; 0: all (default on a GPU), 1: one after "
+                        "another (default on a CPU, the faster there)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -68,8 +74,7 @@ def configs(args, amplitude=None):
     amp = amplitude if amplitude is not None else args.amplitude
     if amp is not None:
         cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
-    if args.unroll is not None:
-        cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=args.unroll))
+    cfg = apply_solver_options(cfg, args)
     if args.weights:
         from jaxsf.tuning import load_weights
 
@@ -113,7 +118,8 @@ def timing_from_bench(bench: dict) -> dict:
 
 def one_sweep(args, cfg, sweep, out):
     from jaxsf import report
-    from jaxsf.sweep import RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint, run_sweep
+    from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
+                             default_lanes, run_sweep)
     import jax
 
     report.ensure_dir(out)
@@ -123,7 +129,7 @@ def one_sweep(args, cfg, sweep, out):
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
     sensor = _plant_name(args.sensor)
     res = run_sweep(sweep, cfg, out, strategy=args.strategy, chunk_steps=args.chunk, plant=plant,
-                    progress=not args.no_progress, sensor=sensor)
+                    progress=not args.no_progress, sensor=sensor, lanes=args.lanes)
     for p in res.problems:
         print("note:", p)
     records = res.records
@@ -131,6 +137,8 @@ def one_sweep(args, cfg, sweep, out):
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": args.strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
+            "kkt_solver": cfg.mpc.kkt_solver,
+            "lanes": default_lanes() if args.lanes is None else args.lanes,
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)"

@@ -15,7 +15,6 @@ evaluation 0..9 by default (SPEC).  ``--steps`` shortens the training runs
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import resource
@@ -31,6 +30,7 @@ import numpy as np  # noqa: E402
 from jaxsf import simulation as sim  # noqa: E402
 from jaxsf import tuning  # noqa: E402
 from jaxsf.config import MODEL_KINDS, ExperimentConfig  # noqa: E402
+from sims.common import add_solver_options, apply_solver_options  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -47,8 +47,7 @@ def parse_args(argv=None):
                    help="differentiate through the estimator's warm start too (default for rbfn: cut)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop Adam once this much wall time is spent (the iterations done are recorded)")
-    p.add_argument("--unroll", type=int, default=1,
-                   help="Riccati stages per scan iteration (MPCConfig.unroll; speed only)")
+    add_solver_options(p)
     p.add_argument("--out", default="out/tune")
     return p.parse_args(argv)
 
@@ -84,7 +83,7 @@ def main(argv=None):
     a = parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     cfg = ExperimentConfig()
-    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=a.unroll))
+    cfg = apply_solver_options(cfg, a)
     detach = a.model == "rbfn" and not a.exact_estimator_grad
     static = sim.LoopStatic(a.model, a.horizon, cfg, detach_estimate=detach)
     theta0 = tuning.initial_params(cfg, a.model)

@@ -54,6 +54,7 @@ def test_defaults_equal_spec():
     (EstimatorConfig, dict(eps_min=60.0), "eps_init"),
     (MPCConfig, dict(horizon=0), "horizon"),
     (MPCConfig, dict(horizon=-3), "horizon"),
+    (MPCConfig, dict(kkt_solver="lu"), "kkt_solver"),
     (SweepConfig, dict(horizons=(1, 0)), "horizons"),
     (TaskConfig, dict(weights=(25.0, float("nan"), 5.0, 25.0, 1.0)), "weights"),
     (TaskConfig, dict(lam=float("nan")), "lam"),

@@ -451,3 +451,67 @@ def test_riccati_unroll_changes_nothing_but_speed(unroll):
                                                                                         unroll=unroll)
     for a, b in ((dU1, dU2), (dX1, dX2)):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-12 * np.max(np.abs(np.asarray(a)))
+
+
+def _random_lq(rng, n, indefinite=False):
+    G = rng.normal(size=(n, 12, 12))
+    Q = np.einsum("nij,nkj->nik", G, G) + 1e-3 * np.eye(12)
+    if indefinite:
+        Q = Q - 1e6 * np.eye(12)  # reduced Hessian far from positive definite
+    return (jnp.asarray(Q), jnp.asarray(rng.normal(size=(n, 12))), jnp.asarray(rng.uniform(1e-6, 1.0, (n, 6))),
+            jnp.asarray(rng.normal(size=(n, 6))))
+
+
+@pytest.mark.parametrize("n", [1, 2, 9, 50])
+def test_condensed_solve_equals_riccati(n):
+    """The dense condensed KKT solve (MPCConfig.kkt_solver="condensed") and
+    the Riccati recursion solve the same barrier QP: steps equal to 1e-10
+    relative on random SPD LQ problems; both give a non-finite step when the
+    reduced Hessian is indefinite (the solver's Gauss-Newton fallback test)."""
+    rng = np.random.default_rng(11 + n)
+    dU1, dX1 = jax.jit(solver.riccati_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
+    rng = np.random.default_rng(11 + n)
+    dU2, dX2 = jax.jit(solver.condensed_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
+    for a, b in ((dU1, dU2), (dX1, dX2)):
+        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-10 * np.max(np.abs(np.asarray(a)))
+    # the residual of the condensed system itself, against a numpy dense solve
+    rng = np.random.default_rng(11 + n)
+    Q, q, R, r = (np.asarray(a) for a in _random_lq(rng, n))
+    C = solver.condensing_matrix(0.01, n)
+    G = np.zeros((n, 12, n, 6))
+    for k in range(n):
+        for i in range(n):
+            G[k, :6, i] = C[k, i, 0] * np.eye(6)
+            G[k, 6:, i] = C[k, i, 1] * np.eye(6)
+    G = G.reshape(12 * n, 6 * n)
+    H = G.T @ _blockdiag(Q) @ G + np.diag(R.ravel())
+    ref_dU = np.linalg.solve(H, -(r.ravel() + G.T @ q.ravel()))
+    assert np.max(np.abs(ref_dU - np.asarray(dU2).ravel())) <= 1e-9 * np.max(np.abs(ref_dU))
+    assert np.max(np.abs(G @ ref_dU - np.asarray(dX2).ravel())) <= 1e-9 * np.max(np.abs(G @ ref_dU))
+    rng = np.random.default_rng(3)
+    bad = _random_lq(rng, n, indefinite=True)
+    assert not np.all(np.isfinite(np.asarray(solver.riccati_solve(0.01, *bad)[0])))
+    assert not np.all(np.isfinite(np.asarray(solver.condensed_solve(0.01, *bad)[0])))
+
+
+def _blockdiag(Q):
+    n = Q.shape[0]
+    out = np.zeros((12 * n, 12 * n))
+    for k in range(n):
+        out[12 * k:12 * k + 12, 12 * k:12 * k + 12] = Q[k]
+    return out
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_condensed_kkt_solver_matches_ipopt_and_riccati(small, kind):
+    """The whole SQP with the condensed linear solver: the same acceptance
+    checks against IPOPT as the default (objective, IPOPT-scaled KKT), and the
+    same solutions as the Riccati solver (objective to 1e-9 relative)."""
+    inst, s_ric = small[kind]
+    cfg = dataclasses.replace(CFG.mpc, kkt_solver="condensed")
+    sol, status, stats = jax.block_until_ready(batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"]))
+    s = dict(sol=sol, status=np.asarray(status), stats=stats, ipopt=s_ric["ipopt"])
+    idx = list(range(len(inst["label"])))
+    _check_objective(inst, s, kind, idx)
+    _check_kkt(inst, s, kind, idx)
+    np.testing.assert_allclose(np.asarray(stats.objective), np.asarray(s_ric["stats"].objective), rtol=1e-9)

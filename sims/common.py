@@ -1,0 +1,43 @@
+"""Command-line options shared by the sims scripts (solver speed settings)."""
+from __future__ import annotations
+
+import dataclasses
+import os
+
+KKT_CHOICES = ("auto", "riccati", "condensed")
+
+
+def use_all_cpu_cores() -> None:
+    """One XLA CPU device per core, so that a CPU sweep's runs are split over
+    every core (:mod:`jaxsf.sweep` shards over ``jax.devices()``; XLA:CPU
+    otherwise runs a program on one device).  Must run before jax is
+    imported; no effect on GPU backends, which stay the default."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
+def add_solver_options(p) -> None:
+    """--unroll and --kkt-solver (MPCConfig speed settings; results agree to round-off)."""
+    p.add_argument("--unroll", type=int, default=None,
+                   help="Riccati stages per scan iteration (MPCConfig.unroll, default 1; speed only)")
+    p.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
+                   help="barrier-QP linear solver: riccati (CPU), condensed (dense Cholesky, GPU); "
+                        "auto: condensed on a GPU, riccati otherwise")
+
+
+def kkt_solver(name: str) -> str:
+    """Resolve "auto" for the default JAX backend."""
+    if name != "auto":
+        return name
+    import jax
+
+    return "condensed" if jax.default_backend() == "gpu" else "riccati"
+
+
+def apply_solver_options(cfg, args):
+    """cfg with the MPC speed settings of ``args`` (validated by MPCConfig)."""
+    kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
+    if args.unroll is not None:
+        kw["unroll"] = args.unroll
+    return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))
