@@ -2,23 +2,30 @@
 
 Recipe::
 
-    groups = plan(sweep_cfg, strategy)          # one batch per model (padded horizons)
-    runs   = build_runs(groups, cfg)            # stacked RunParams per group
-    state  = init(groups, runs)                 # one jitted call, all groups
+    groups = plan(sweep_cfg, strategy)          # batches: per model ("pad") or per model and horizon ("group")
+    runs   = build_runs(group, cfg)             # stacked RunParams per group
+    states, advance = _programs(groups, runs)   # one init + one advance program per group
     for chunk in time chunks:                   # progress bar + atomic checkpoint
-        state, logs = advance(groups, runs, state, chunk)
+        states, logs = advance(runs, states)
     results = summaries(logs)                   # per-run metrics -> CSV / JSON
 
-Horizons are handled by *padding*: every run of a model is solved as an
-N_max-stage OCP whose stages beyond its own horizon are masked (no cost, no
-bounds, zero inputs; see :func:`jaxsf.ocp.make_data`), so one batch holds all
-nine horizons and one program is compiled per model.  ``strategy="group"``
-compiles one program per (model, horizon) instead: fewer flops (no padding)
-but nine times the compilation; :mod:`sims.sweep` reports both.
+Horizons: ``strategy="pad"`` solves every run of a model as an N_max-stage
+OCP whose stages beyond its own horizon are masked (no cost, no bounds, zero
+inputs; see :func:`jaxsf.ocp.make_data`), so one batch holds all nine
+horizons and one program is compiled per model: the choice for a GPU, where
+a vmapped batch costs about as much as one run and fewer programs mean fewer
+sequential kernel chains.  ``strategy="group"`` compiles one program per
+(model, horizon): no padded flops, the choice for a CPU, where each run costs
+its own horizon's work (:func:`default_strategy`).
 
-Each group's batch is split over ``jax.devices()`` with ``shard_map`` (every
-device runs its own runs and its own solver loops, so results do not depend
-on how the runs are split).
+Inside a group the runs are either vmapped (``lanes=0``, GPU) or mapped one
+after another with ``lax.map`` (``lanes=1``, CPU: a vmapped solver loop runs
+until its slowest lane converges and its batched ops vectorise poorly); see
+:func:`batched`.  Each group's batch is split over ``jax.devices()`` with
+``shard_map`` (every device runs its own runs and its own solver loops, so
+results do not depend on how the runs are split); several processes can
+share one output folder, each running a share of the groups
+(:func:`work_split`, the ``--workers`` option of :mod:`sims.sweep`).
 """
 from __future__ import annotations
 
@@ -39,6 +46,13 @@ from jaxsf.config import ExperimentConfig, SweepConfig
 from jaxsf.surfaces import make_bspline, surface_frame
 
 STRATEGIES = ("pad", "group")
+
+
+def default_strategy() -> str:
+    """"group" on a CPU (each run solved alone at its own horizon: padding
+    would cost flops), "pad" on accelerators (one vmapped program per model:
+    fewer sequential programs)."""
+    return "group" if jax.default_backend() == "cpu" else "pad"
 
 
 class RunKey(NamedTuple):
@@ -394,10 +408,42 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
     return [RunKey(s, m, n) for m in sweep.models for n in sweep.horizons for s in sweep.seeds]
 
 
+def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 600) -> List[List[SweepConfig]]:
+    """Split a sweep into tasks for ``workers`` processes.
+
+    A task is a SweepConfig with all seeds of one model and one horizon
+    ("group") or all horizons ("pad"): one program to compile and its runs.
+    Tasks go longest first to the least-loaded worker, by an estimated cost
+    of 20 s compilation plus, per run, n_steps x (0.3 + 0.25 N_max) ms (the
+    CPU's per-step time, roughly).  Deterministic: a resumed sweep gives
+    each worker the same tasks (and so its own checkpoint back).
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if strategy == "group":
+        tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=(n,)) for m in sweep.models
+                 for n in sweep.horizons]
+    else:
+        tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=sweep.horizons) for m in sweep.models]
+
+    def cost(t):
+        return 20.0 + len(t.seeds) * n_steps * (0.3 + 0.25 * max(t.horizons)) * 1e-3 * len(t.horizons)
+
+    load = [0.0] * workers
+    out: List[List[SweepConfig]] = [[] for _ in range(workers)]
+    for t in sorted(tasks, key=cost, reverse=True):
+        w = min(range(workers), key=lambda i: (load[i], i))
+        out[w].append(t)
+        load[w] += cost(t)
+    return out
+
+
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
               save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact",
-              lanes: int | None = None) -> SweepResult:
+              lanes: int | None = None, checkpoint: str = "checkpoint.npz") -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -409,6 +455,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     an interruption would; the records of unfinished runs are then absent.
     ``lanes``: runs vmapped side by side per device (see :func:`batched`);
     None: :func:`default_lanes` (1 on a CPU, all on an accelerator).
+    ``checkpoint``: the checkpoint's file name under ``out_dir`` (worker
+    processes sharing an ``out_dir`` each use their own).
     """
     import time
 
@@ -438,7 +486,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     computed = 0
     if groups:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
-        ck_path = os.path.join(out_dir, "checkpoint.npz")
+        ck_path = os.path.join(out_dir, checkpoint)
         ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk)
                                    + f"lanes{lanes}")
         t_c = time.perf_counter()

@@ -37,8 +37,9 @@ def _parse(argv):
     p.add_argument("--duration", type=float, default=None, help="seconds per run (default 6.0)")
     p.add_argument("--amplitude", type=float, default=None, help="surface coefficient half-range [m] (0.05)")
     p.add_argument("--roughness", action="store_true", help="study amplitudes 0.025, 0.05, 0.10 m")
-    p.add_argument("--strategy", default="pad", choices=("pad", "group"),
-                   help="pad: one batch per model, horizons padded (default); group: one per model and horizon")
+    p.add_argument("--strategy", default="auto", choices=("auto", "pad", "group"),
+                   help="pad: one batch per model, horizons padded; group: one per model and horizon; "
+                        "auto (default): group on a CPU, pad on a GPU")
     p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
     p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
                    help="plant (default: the paper's double integrator)")
@@ -51,8 +52,16 @@ def _parse(argv):
     p.add_argument("--lanes", type=int, default=None,
                    help="runs vmapped side by side per device; 0: all (default on a GPU), 1: one after "
                         "another (default on a CPU, the faster there)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes, each compiling and running its share of the (model, horizon) "
+                        "programs on one core (default: one per core on a CPU, 1 on a GPU)")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # internal: "i/K OUT AMPLITUDE"
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    args.argv = list(argv)
+    if args.workers is not None and args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
+    return args
 
 
 def configs(args, amplitude=None):
@@ -119,7 +128,7 @@ def timing_from_bench(bench: dict) -> dict:
 def one_sweep(args, cfg, sweep, out):
     from jaxsf import report
     from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
-                             default_lanes, run_sweep)
+                             default_lanes, default_strategy, run_sweep, work_split)
     import jax
 
     report.ensure_dir(out)
@@ -128,20 +137,34 @@ def one_sweep(args, cfg, sweep, out):
           f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
     sensor = _plant_name(args.sensor)
-    res = run_sweep(sweep, cfg, out, strategy=args.strategy, chunk_steps=args.chunk, plant=plant,
-                    progress=not args.no_progress, sensor=sensor, lanes=args.lanes)
+    strategy = default_strategy() if args.strategy == "auto" else args.strategy
+    lanes = default_lanes() if args.lanes is None else args.lanes
+    tasks = work_split(sweep, strategy, 1)[0]
+    n_workers = min(len(tasks), args.workers or (os.cpu_count() or 1 if jax.default_backend() == "cpu" else 1))
+    workers = []
+    t_w = time.perf_counter()
+    if n_workers > 1:
+        workers = run_workers(args, out, cfg, sweep, n_workers, not args.no_progress, plant, sensor)
+    t_w = time.perf_counter() - t_w
+    res = run_sweep(sweep, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant,
+                    progress=not args.no_progress, sensor=sensor, lanes=lanes)
     for p in res.problems:
         print("note:", p)
     records = res.records
-    meta = {"computed_runs": res.computed, "wall_s": res.wall_s, "first_call_s": res.compile_s,
+    wall = t_w + res.wall_s
+    computed = res.computed + sum(w["computed"] for w in workers)
+    # with workers: the busiest worker's time in its programs' first chunks (compilation + one chunk)
+    first_call = res.compile_s if not workers else max(w["first_call_s"] for w in workers)
+    meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
-            "strategy": args.strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
+            "strategy": strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
             "kkt_solver": cfg.mpc.kkt_solver,
-            "lanes": default_lanes() if args.lanes is None else args.lanes,
+            "lanes": lanes,
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
     peak = meta.get("device_peak_bytes_in_use")
-    print(f"computed {res.computed} runs in {res.wall_s:.1f} s (first call incl. compilation {res.compile_s:.1f} s)"
+    print(f"computed {computed} runs in {wall:.1f} s (first call incl. compilation {first_call:.1f} s"
+          + (f"; {len(workers)} worker processes" if workers else "") + ")"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
@@ -164,6 +187,93 @@ def one_sweep(args, cfg, sweep, out):
     print()
     print(report.claims_table(rows))
     return records, rows
+
+
+def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
+    """Run the sweep's tasks (:func:`jaxsf.sweep.work_split`) in ``n`` worker
+    processes of one XLA CPU device each, wait for them with a progress bar
+    over finished runs, and return each worker's summary.
+
+    Why processes: on a CPU most of a cold sweep is XLA compilation (about
+    15-40 s per program, 27 programs), which holds the GIL, so threads do not
+    overlap it (measured); processes compile and run on all cores.  Each
+    worker stores its finished runs in the shared run store and keeps its
+    own checkpoint, so an interrupted sweep resumes with the same command.
+    """
+    import subprocess
+
+    from tqdm.auto import tqdm
+
+    from jaxsf.sweep import RunStore, all_keys, config_fingerprint
+
+    store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
+    keys = all_keys(sweep)
+    count = lambda: sum(os.path.exists(store.path(k)) for k in keys)  # noqa: E731
+    if count() == len(keys):
+        return []  # all finished: nothing to start (run_sweep validates and loads them)
+    wdir = os.path.join(out, "workers")
+    os.makedirs(wdir, exist_ok=True)
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1").strip()
+    procs = []
+    for i in range(n):
+        spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r}"
+        cmd = [sys.executable, "-m", "sims.sweep", *args.argv, "--worker", spec, "--no-progress"]
+        log = open(os.path.join(wdir, f"w{i}.log"), "w")
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+    bar = tqdm(total=len(keys), initial=count(), desc=f"sweep ({n} workers)", unit="run", disable=not progress)
+    try:
+        while any(p.poll() is None for p, _ in procs):
+            time.sleep(2.0)
+            bar.update(count() - bar.n)
+    except BaseException:
+        for p, _ in procs:
+            p.terminate()
+        raise
+    finally:
+        bar.close()
+        for _, log in procs:
+            log.close()
+    bad = [i for i, (p, _) in enumerate(procs) if p.returncode != 0]
+    if bad:
+        tails = []
+        for i in bad:
+            with open(os.path.join(wdir, f"w{i}.log")) as f:
+                tails.append(f"worker {i} (exit {procs[i][0].returncode}): " + f.read()[-2000:])
+        raise RuntimeError("sweep worker failed; finished runs are kept, rerun to resume\n" + "\n".join(tails))
+    summaries = []
+    for i in range(n):
+        with open(os.path.join(wdir, f"w{i}.json")) as f:
+            summaries.append(json.load(f))
+    return summaries
+
+
+def worker_main(args) -> int:
+    """A worker process: run its share of the tasks, one program at a time."""
+    from jaxsf.sweep import atomic_write_json, default_lanes, default_strategy, run_sweep, work_split
+
+    spec, out, amp = args.worker.split(" ")
+    i, n = (int(v) for v in spec.split("/"))
+    cfg, sweep = configs(args, amplitude=float(amp))
+    strategy = default_strategy() if args.strategy == "auto" else args.strategy
+    lanes = default_lanes() if args.lanes is None else args.lanes
+    plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
+    t0 = time.perf_counter()
+    tasks = []
+    for task in work_split(sweep, strategy, n, cfg.sim.n_steps)[i]:
+        res = run_sweep(task, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant, progress=False,
+                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_w{i}.npz")
+        for p in res.problems:
+            print("note:", p)
+        tasks.append({"models": list(task.models), "horizons": list(task.horizons), "computed": res.computed,
+                      "wall_s": res.wall_s, "first_call_s": res.compile_s})
+        print(f"worker {i}: {task.models[0]} N={list(task.horizons)}: {res.computed} runs in {res.wall_s:.1f} s "
+              f"(first call {res.compile_s:.1f} s)", flush=True)
+    wall = time.perf_counter() - t0
+    atomic_write_json(os.path.join(out, "workers", f"w{i}.json"),
+                      {"worker": i, "wall_s": wall, "computed": sum(t["computed"] for t in tasks),
+                       "first_call_s": sum(t["first_call_s"] for t in tasks), "tasks": tasks})
+    return 0
 
 
 def _fig4(cfg, key, log, path):
@@ -216,6 +326,8 @@ def main(argv=None):
     args = _parse(sys.argv[1:] if argv is None else argv)
     _enable_compile_cache()
     try:
+        if args.worker:
+            return worker_main(args)
         if args.roughness:
             per_amp = []
             for amp in (0.025, 0.05, 0.10):

@@ -73,6 +73,84 @@ def test_batched_sweep_equals_single_runs(model):
     assert np.max(np.abs(np.asarray(logs.u[0]) - np.asarray(logs.u[1]))) > 1e-6
 
 
+@pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
+def test_mapped_sweep_equals_single_runs(model):
+    """lanes=1 (the CPU default: lax.map, run by run), 50-step closed loops,
+    2 surfaces, 2 horizons: the one-call batch equals each run computed alone
+    (by the sweep, and by the plain jitted closed loop) to 1e-9, for every
+    model; limits hold at every step."""
+    cfg = _cfg(0.5)
+    sweep = jaxsf.SweepConfig(seeds=(3, 4), models=(model,), horizons=(2, 5))
+    (group,) = sw.plan(sweep, cfg, "pad")
+    runs = sw.build_runs(group, cfg, n_pad_to=1)
+    _, (logs,) = sw.make_advance((group,), 50, 1)((runs,), sw.make_init((group,), 1)((runs,)))
+    single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
+    frame = surface_frame(cfg.surface)
+    for i, key in enumerate(group.keys):
+        one = sw.Group(group.static, (key,))
+        r1 = sw.build_runs(one, cfg, n_pad_to=1)
+        _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
+        log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
+        for ref in (np.asarray(log1.x[0]), np.asarray(log2.x)):
+            np.testing.assert_allclose(np.asarray(logs.x[i]), ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
+    u, qd = np.asarray(logs.u), np.asarray(logs.x)[..., 6:]
+    assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
+    assert np.max(np.abs(qd)) <= cfg.robot.qd_max
+    assert np.all(np.asarray(logs.mpc_status) == 0)
+
+
+def test_work_split_covers_every_run_once():
+    sweep = jaxsf.default_sweep()
+    for strategy, n_tasks in (("group", 27), ("pad", 3)):
+        for w in (1, 2, 3, 8):
+            parts = sw.work_split(sweep, strategy, w)
+            assert len(parts) == w and sum(len(p) for p in parts) == n_tasks
+            keys = [k for part in parts for t in part for k in sw.all_keys(t)]
+            assert sorted(keys) == sorted(sw.all_keys(sweep))  # each run exactly once
+            assert sw.work_split(sweep, strategy, w) == parts  # deterministic (resume finds its checkpoint)
+    # longest first: the three N = 50 tasks are not all on one of two workers
+    a, b = sw.work_split(sweep, "group", 2)
+    n50 = [sum(50 in t.horizons for t in part) for part in (a, b)]
+    assert min(n50) >= 1, n50
+    with pytest.raises(ValueError, match="workers"):
+        sw.work_split(sweep, "group", 0)
+    with pytest.raises(ValueError, match="strategy"):
+        sw.work_split(sweep, "spread", 2)
+
+
+def test_cli_workers_equal_one_process_and_resume(tmp_path):
+    """``sims.sweep --workers 2`` (two processes sharing the output folder)
+    gives the records of a one-process sweep (J to 1e-12 relative), and a
+    rerun recomputes nothing."""
+    import subprocess
+    import sys
+
+    args = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.2",
+            "--no-progress", "--strategy", "group", "--chunk", "10"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def run(out, workers):
+        p = subprocess.run([sys.executable, "-m", "sims.sweep", "--out", str(out), "--workers", str(workers), *args],
+                           cwd=repo, env=env, capture_output=True, text=True, timeout=1200)
+        assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+        with open(os.path.join(out, "results.json")) as f:
+            return p.stdout, json.load(f)
+
+    out2, two = run(tmp_path / "two", 2)
+    _, one = run(tmp_path / "one", 1)
+    assert "2 worker processes" in out2 and len(two["meta"]["workers"]) == 2
+    assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w1.json", "w1.log"]
+    j1 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in one["runs"]}
+    j2 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in two["runs"]}
+    assert j1.keys() == j2.keys() and len(j1) == 2
+    for k in j1:
+        assert abs(j1[k] - j2[k]) <= 1e-12 * j1[k], (k, j1[k], j2[k])
+    again, rec = run(tmp_path / "two", 2)
+    assert rec["meta"]["computed_runs"] == 0 and "computed 0 runs" in again
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["quadratic", "ground_truth"])
 def test_batched_sweep_equals_unbatched_program(model):
