@@ -7,6 +7,15 @@ sweep resumes from DIR/checkpoint.npz when rerun with the same command.
 
 ``--roughness`` runs the whole sweep at amplitudes 0.025, 0.05 and 0.10 m
 (DIR/amp_<A>/...) and prints which model and horizon suit which surface.
+
+Execution defaults follow the backend.  CPU: one worker process per core
+(DIR/workers/w<i>.log, .json), one program per (model, horizon), runs one
+after another (``--lanes 1``), Riccati QP solves; measured on a 2-core x86_64
+CPU: 270 runs in 727 s from an empty compilation cache, against about 2 h
+(extrapolated from its first 50 steps) for one process vmapping each
+model's 90 padded runs.  GPU: one process,
+one vmapped program per model (``--strategy pad --lanes 0``), condensed QP
+solves (``--kkt-solver condensed``).
 """
 from __future__ import annotations
 
@@ -160,11 +169,12 @@ def one_sweep(args, cfg, sweep, out):
             "strategy": strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
             "kkt_solver": cfg.mpc.kkt_solver,
-            "lanes": lanes,
+            "lanes": lanes, "host_max_rss_mib": max([_max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {computed} runs in {wall:.1f} s (first call incl. compilation {first_call:.1f} s"
-          + (f"; {len(workers)} worker processes" if workers else "") + ")"
+          + (f"; {len(workers)} worker processes" if workers else "")
+          + f"; peak host memory per process {meta['host_max_rss_mib']:.0f} MiB)"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
@@ -248,12 +258,41 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     return summaries
 
 
+def _max_rss_mib() -> float:
+    """Peak resident memory of this process [MiB] (host memory: what a CPU
+    sweep uses; GPU memory is reported by jaxsf.report.device_memory)."""
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return kb / (2**20 if sys.platform == "darwin" else 1024)
+
+
+def _exit_with_parent():
+    """A worker never outlives its sweep (a killed sweep rerun must not race
+    orphaned workers over the same checkpoints): exit once the parent is gone,
+    even if it was SIGKILLed.  A watchdog thread, so the exit waits at most
+    for a compilation in progress (XLA holds the GIL while compiling)."""
+    import threading
+
+    ppid = os.getppid()
+
+    def watch():
+        while os.getppid() == ppid:
+            time.sleep(0.5)
+        os._exit(3)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def worker_main(args) -> int:
     """A worker process: run its share of the tasks, one program at a time."""
     from jaxsf.sweep import atomic_write_json, default_lanes, default_strategy, run_sweep, work_split
 
+    _exit_with_parent()
     spec, out, amp = args.worker.split(" ")
     i, n = (int(v) for v in spec.split("/"))
+    with open(os.path.join(out, "workers", f"w{i}.pid"), "w") as f:
+        f.write(str(os.getpid()))
     cfg, sweep = configs(args, amplitude=float(amp))
     strategy = default_strategy() if args.strategy == "auto" else args.strategy
     lanes = default_lanes() if args.lanes is None else args.lanes
@@ -272,6 +311,7 @@ def worker_main(args) -> int:
     wall = time.perf_counter() - t0
     atomic_write_json(os.path.join(out, "workers", f"w{i}.json"),
                       {"worker": i, "wall_s": wall, "computed": sum(t["computed"] for t in tasks),
+                       "max_rss_mib": _max_rss_mib(),
                        "first_call_s": sum(t["first_call_s"] for t in tasks), "tasks": tasks})
     return 0
 

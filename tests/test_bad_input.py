@@ -266,3 +266,53 @@ def test_sigkill_mid_sweep_then_resume_is_identical(tmp_path):
     log_ref = p_ref.communicate(timeout=900)[0]
     assert p_ref.returncode == 0, log_ref
     assert _runs(out) == _runs(ref)
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "State:\tZ" not in f.read()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc to watch the worker processes")
+def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
+    """``--workers 2``: SIGKILL the sweep once a worker has checkpointed; both
+    workers exit with it (none keeps writing into the folder), and the rerun
+    finishes with the records of an uninterrupted sweep."""
+    args = ["--models", "ground_truth", "--seeds", "0", "--horizons", "1", "2", "--duration", "0.3",
+            "--chunk", "5", "--no-progress", "--workers", "2", "--strategy", "group"]
+
+    def sweep(out):
+        return subprocess.Popen([sys.executable, "-m", "sims.sweep", "--out", out] + args, cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    ref, out = str(tmp_path / "ref"), str(tmp_path / "killed")
+    p_ref = sweep(ref)
+    p = sweep(out)
+    wdir = os.path.join(out, "workers")
+    t0 = time.time()
+    def checkpointed():
+        return os.path.isdir(out) and any(f.startswith("checkpoint_w") for f in os.listdir(out))
+
+    while not checkpointed():
+        assert p.poll() is None, "the sweep ended before a worker checkpoint:\n" + p.stdout.read()
+        assert time.time() - t0 < 900
+        time.sleep(0.01)
+    pids = [int(open(os.path.join(wdir, f)).read()) for f in sorted(os.listdir(wdir)) if f.endswith(".pid")]
+    assert len(pids) == 2
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    t0 = time.time()
+    while any(_alive(q) for q in pids):
+        assert time.time() - t0 < 60, "a worker outlived the killed sweep"
+        time.sleep(0.1)
+    assert not os.path.exists(os.path.join(out, "results.json"))
+    p2 = sweep(out)
+    log2 = p2.communicate(timeout=900)[0]
+    assert p2.returncode == 0, log2
+    log_ref = p_ref.communicate(timeout=900)[0]
+    assert p_ref.returncode == 0, log_ref
+    assert _runs(out) == _runs(ref)

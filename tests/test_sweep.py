@@ -40,8 +40,9 @@ _BATCH_DEFECT = pytest.mark.xfail(
            "1.4e-14 and 1.1e-15; YNNPACK also takes elementwise/reduce ops from 4096 elements, so batch 1 vs 2 "
            "differ even for multiply-and-sum); the first RBFN estimate differs by 8.9e-15 and the loop amplifies "
            "it to |du| 5e-3 by step 15. Quadratic: estimator bitwise equal to step 21, the solve differs by 1e-16 "
-           "at step 15, |du| 2e-9 by step 47. Batch 2 vs 20 differs too (a second, unidentified op). See the "
-           "issue 5 notes",
+           "at step 15, |du| 2e-9 by step 47. Batch 2 vs 20 differs too (a second, unidentified op). This is the "
+           "vmapped (GPU) path run on a CPU; the CPU default (lanes=1, lax.map) is equal for every model "
+           "(test_mapped_sweep_equals_single_runs). See the issue 5 notes",
     strict=False)
 
 
@@ -141,7 +142,9 @@ def test_cli_workers_equal_one_process_and_resume(tmp_path):
     out2, two = run(tmp_path / "two", 2)
     _, one = run(tmp_path / "one", 1)
     assert "2 worker processes" in out2 and len(two["meta"]["workers"]) == 2
-    assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w1.json", "w1.log"]
+    assert all(w["max_rss_mib"] > 50 for w in two["meta"]["workers"])  # a JAX process holds > 50 MiB
+    assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w0.pid", "w1.json", "w1.log",
+                                                                  "w1.pid"]
     j1 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in one["runs"]}
     j2 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in two["runs"]}
     assert j1.keys() == j2.keys() and len(j1) == 2
