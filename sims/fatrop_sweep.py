@@ -214,9 +214,14 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
 
 def fingerprint(cfg: ExperimentConfig, n_steps: int) -> str:
     """Run-store fingerprint: the configuration (as the JAX sweep's), the
-    solver and its settings, the number of steps."""
+    solver and its settings, the number of steps.  The JAX solver's speed-only
+    settings (``MPCConfig.unroll``, ``kkt_solver``) are fixed to their
+    defaults first: FATROP runs do not depend on them."""
+    import dataclasses
+
     import casadi
 
+    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=1, kkt_solver="riccati"))
     return config_fingerprint(cfg, PLANT, f"|fatrop max_iter={FATROP_MAX_ITER} casadi={casadi.__version__}"
                                           f"|n_steps={n_steps}")
 

@@ -105,3 +105,15 @@ def test_compare_ratio(cfg, store_dir):
     assert cmp["per_model"]["ground_truth"]["median"] == pytest.approx(0.5)
     assert cmp["missing"] == [] and cmp["notes"] == []
     assert "J_fatrop / J_jax" in fs.compare_table(cmp)
+
+
+def test_fingerprint_ignores_the_jax_solver_speed_settings():
+    """FATROP runs do not depend on MPCConfig.unroll / kkt_solver, so stored
+    FATROP runs stay valid when those change; any other setting counts."""
+    import dataclasses
+
+    cfg = ExperimentConfig()
+    fast = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=7, kkt_solver="condensed"))
+    assert fs.fingerprint(fast, STEPS) == fs.fingerprint(cfg, STEPS)
+    other = cfg.replace(mpc=dataclasses.replace(cfg.mpc, tol=1e-8))
+    assert fs.fingerprint(other, STEPS) != fs.fingerprint(cfg, STEPS)
