@@ -12,7 +12,8 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   with H_GN the Gauss-Newton Hessian 2 c J^T W J of the least-squares cost
   (c = obj_scale * dt) and Sigma = z_L/s_L + z_U/s_U the primal-dual barrier
   Hessian, by a Riccati recursion over the stages (O(N) with 12 states and 6
-  inputs per stage, instead of O(N^3) dense);
+  inputs per stage, instead of O(N^3) dense; or, with MPCConfig.kkt_solver=
+  "condensed", by a dense Cholesky solve of the condensed QP, for GPUs);
 * globalisation: because the iterates are dynamically feasible, the log-
   barrier function phi_mu itself is an exact merit function; the step is cut
   by the fraction-to-boundary rule and then by Armijo backtracking on

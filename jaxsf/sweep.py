@@ -541,42 +541,23 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems)
 
 
-def compile_parallel(jobs, workers: int | None = None):
-    """Compile ``[(jitted fn, args)]`` ahead of time, several at once.
-
-    XLA compiles with the GIL released, so threads overlap the compilations
-    of independent programs (one per group: on a CPU the sweep's
-    compilation is most of a cold start).  Uses the persistent compilation
-    cache like any jit.  Returns the compiled executables in job order.
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    workers = workers or os.cpu_count() or 1
-    if len(jobs) == 1 or workers == 1:
-        return [f.lower(*a).compile() for f, a in jobs]
-    with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
-        return list(ex.map(lambda fa: fa[0].lower(*fa[1]).compile(), jobs))
-
-
 def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):
-    """One program per group (init and advance), compiled in parallel.
+    """One program per group (init and advance), each jitted on its own.
 
     Returns (initial states per group, advance(runs, states) -> (states,
     logs) over all groups, shapes of one chunk's logs).  Groups are
     independent, so separate programs give the same results as one program
-    holding all of them, and compile in parallel instead of as one large
-    module (27 groups in one module: XLA:CPU warned "very slow compile").
+    holding all of them, without one large module to compile (27 groups in
+    one module: XLA:CPU warned "very slow compile").  Compilation happens at
+    each program's first call.
     """
     inits = [make_init((g,), lanes) for g in groups]
     advs = [make_advance((g,), chunk, lanes) for g in groups]
-    init_c = compile_parallel([(f, ((r,),)) for f, r in zip(inits, runs)])
-    states = tuple(c((r,))[0] for c, r in zip(init_c, runs))
-    jobs = [(f, ((r,), (s,))) for f, r, s in zip(advs, runs, states)]
-    adv_c = compile_parallel(jobs)
-    logs_shape = tuple(jax.eval_shape(f, *a)[1][0] for f, a in jobs)
+    states = tuple(f((r,))[0] for f, r in zip(inits, runs))
+    logs_shape = tuple(jax.eval_shape(f, (r,), (s,))[1][0] for f, r, s in zip(advs, runs, states))
 
     def advance(runs, states):
-        out = [c((r,), (s,)) for c, r, s in zip(adv_c, runs, states)]
+        out = [f((r,), (s,)) for f, r, s in zip(advs, runs, states)]
         return tuple(o[0][0] for o in out), tuple(o[1][0] for o in out)
 
     jax.block_until_ready(states)

@@ -134,6 +134,14 @@ def timing_from_bench(bench: dict) -> dict:
     return {"mpc": mpc, "machine": machine}
 
 
+def _execution(args):
+    """(strategy, lanes) of the CLI options, "auto"/None resolved for the backend."""
+    from jaxsf.sweep import default_lanes, default_strategy
+
+    return (default_strategy() if args.strategy == "auto" else args.strategy,
+            default_lanes() if args.lanes is None else args.lanes)
+
+
 def one_sweep(args, cfg, sweep, out):
     from jaxsf import report
     from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
@@ -146,10 +154,10 @@ def one_sweep(args, cfg, sweep, out):
           f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
     sensor = _plant_name(args.sensor)
-    strategy = default_strategy() if args.strategy == "auto" else args.strategy
-    lanes = default_lanes() if args.lanes is None else args.lanes
+    strategy, lanes = _execution(args)
     tasks = work_split(sweep, strategy, 1)[0]
-    n_workers = min(len(tasks), args.workers or (os.cpu_count() or 1 if jax.default_backend() == "cpu" else 1))
+    default_workers = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+    n_workers = min(len(tasks), args.workers or default_workers)
     workers = []
     t_w = time.perf_counter()
     if n_workers > 1:
@@ -286,7 +294,7 @@ def _exit_with_parent():
 
 def worker_main(args) -> int:
     """A worker process: run its share of the tasks, one program at a time."""
-    from jaxsf.sweep import atomic_write_json, default_lanes, default_strategy, run_sweep, work_split
+    from jaxsf.sweep import atomic_write_json, run_sweep, work_split
 
     _exit_with_parent()
     spec, out, amp = args.worker.split(" ")
@@ -294,8 +302,7 @@ def worker_main(args) -> int:
     with open(os.path.join(out, "workers", f"w{i}.pid"), "w") as f:
         f.write(str(os.getpid()))
     cfg, sweep = configs(args, amplitude=float(amp))
-    strategy = default_strategy() if args.strategy == "auto" else args.strategy
-    lanes = default_lanes() if args.lanes is None else args.lanes
+    strategy, lanes = _execution(args)
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     t0 = time.perf_counter()
     tasks = []
