@@ -157,7 +157,7 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
                                         fixed_iter=static.differentiable)
     est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
     data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
-    warm = solver.shift(s.sol)
+    warm = solver.shift(s.sol, run.horizon)
     if static.differentiable:
         warm = jax.lax.stop_gradient(warm)
         sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)

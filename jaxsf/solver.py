@@ -148,10 +148,25 @@ def interior_rollout(st: OCPStatic, x0, U, push: float = _BOUND_PUSH):
     return U, X, ok
 
 
-def shift(sol: Solution) -> Solution:
-    """Shift a solution one stage ahead (drop stage 0, repeat the last)."""
-    def sh(a):
-        return jnp.concatenate([a[1:], a[-1:]], axis=0)
+def shift(sol: Solution, horizon=None) -> Solution:
+    """Shift a solution one stage ahead (drop stage 0, repeat the last).
+
+    ``horizon``: the active horizon n <= N of a padded problem (may be
+    traced; None: n = N).  Stage k takes stage min(k + 1, n - 1), so the
+    last *active* stage is repeated, as the unpadded n-stage problem does
+    (padding stages get copies; the solver masks them).  Without it a padded
+    run's last active stage would be warm-started from a padding stage
+    (zero input, zero multipliers).
+    """
+    N = sol.U.shape[0]
+    if horizon is None:
+        def sh(a):
+            return jnp.concatenate([a[1:], a[-1:]], axis=0)
+    else:
+        idx = jnp.minimum(jnp.arange(N) + 1, jnp.clip(horizon, 1, N) - 1)
+
+        def sh(a):
+            return a[idx]
     return Solution(sh(sol.U), sh(sol.X), sh(sol.zl_u), sh(sol.zu_u), sh(sol.zl_x), sh(sol.zu_x), sol.mu)
 
 

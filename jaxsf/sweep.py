@@ -45,14 +45,42 @@ from jaxsf import simulation as sim
 from jaxsf.config import ExperimentConfig, SweepConfig
 from jaxsf.surfaces import make_bspline, surface_frame
 
-STRATEGIES = ("pad", "group")
+STRATEGIES = ("pad", "group", "bucket")
+
+# Upper bounds of the horizon buckets of strategy "bucket": every horizon
+# <= 5 shares one program (padded to the largest of them in the sweep),
+# every horizon in (5, 20] another; longer horizons get one each.  Measured
+# on a 2-core x86_64 CPU, a program costs 13-20 s to compile, about what
+# padding N = 10 to 20 or N = 1 to 5 adds in run time over 10 runs, while
+# padding N = 40 to 50 would add ~25 s (docstring of sims.sweep).
+BUCKET_BOUNDS = (5, 20)
 
 
 def default_strategy() -> str:
-    """"group" on a CPU (each run solved alone at its own horizon: padding
-    would cost flops), "pad" on accelerators (one vmapped program per model:
+    """"bucket" on a CPU (short horizons share a padded program: fewer
+    compilations; long ones run alone at their own horizon: padding costs
+    flops there), "pad" on accelerators (one vmapped program per model:
     fewer sequential programs)."""
-    return "group" if jax.default_backend() == "cpu" else "pad"
+    return "bucket" if jax.default_backend() == "cpu" else "pad"
+
+
+def horizon_buckets(horizons: Sequence[int], strategy: str) -> List[Tuple[int, ...]]:
+    """The horizons of each program of a model, in increasing order:
+    "pad" all in one, "group" one each, "bucket" by :data:`BUCKET_BOUNDS`
+    (each horizon goes with the others below the same smallest bound >= it;
+    horizons above every bound alone)."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    hs = sorted(set(int(h) for h in horizons))
+    if strategy == "pad":
+        return [tuple(hs)] if hs else []
+    if strategy == "group":
+        return [(h,) for h in hs]
+    out: Dict[int, List[int]] = {}
+    for h in hs:
+        b = min((b for b in BUCKET_BOUNDS if h <= b), default=None)
+        out.setdefault(h if b is None else -b, []).append(h)
+    return sorted((tuple(v) for v in out.values()), key=lambda t: t[-1])
 
 
 class RunKey(NamedTuple):
@@ -89,8 +117,10 @@ def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
 
 def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant: str = "double_integrator",
          exclude: Sequence[RunKey] = (), sensor: str = "exact") -> List[Group]:
-    """Split the sweep into batches ("pad": one per model; "group": one per model and horizon).
-    ``sensor``: "exact" or a name from :func:`sensor_name`."""
+    """Split the sweep into batches ("pad": one per model; "group": one per
+    model and horizon; "bucket": one per model and horizon bucket, see
+    :func:`horizon_buckets`), each padded to the largest horizon among its
+    unfinished runs.  ``sensor``: "exact" or a name from :func:`sensor_name`."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     skip = set(exclude)
@@ -100,12 +130,11 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant
         keys = [k for k in keys if k not in skip]
         if not keys:
             continue
-        if strategy == "pad":
-            buckets = {max(k.horizon for k in keys): keys}
-        else:
-            buckets = {}
-            for k in keys:
-                buckets.setdefault(k.horizon, []).append(k)
+        buckets = {}
+        for hs in horizon_buckets(sweep.horizons, strategy):
+            ks = [k for k in keys if k.horizon in hs]
+            if ks:
+                buckets[max(k.horizon for k in ks)] = ks
         for n_pad, ks in sorted(buckets.items()):
             est = dataclasses.replace(cfg.estimator, model=model)
             groups.append(Group(sim.LoopStatic(model, n_pad, cfg.replace(estimator=est), plant, sensor),
@@ -411,8 +440,9 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
 def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 600) -> List[List[SweepConfig]]:
     """Split a sweep into tasks for ``workers`` processes.
 
-    A task is a SweepConfig with all seeds of one model and one horizon
-    ("group") or all horizons ("pad"): one program to compile and its runs.
+    A task is a SweepConfig with all seeds of one model and the horizons of
+    one of its programs (:func:`horizon_buckets`): one program to compile
+    and its runs.
     Tasks go longest first to the least-loaded worker, by an estimated cost
     of 20 s compilation plus, per run, n_steps x (0.3 + 0.25 N_max) ms (the
     CPU's per-step time, roughly).  Deterministic: a resumed sweep gives
@@ -422,11 +452,8 @@ def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 6
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if strategy == "group":
-        tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=(n,)) for m in sweep.models
-                 for n in sweep.horizons]
-    else:
-        tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=sweep.horizons) for m in sweep.models]
+    tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=hs) for m in sweep.models
+             for hs in horizon_buckets(sweep.horizons, strategy)]
 
     def cost(t):
         return 20.0 + len(t.seeds) * n_steps * (0.3 + 0.25 * max(t.horizons)) * 1e-3 * len(t.horizons)

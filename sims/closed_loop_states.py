@@ -66,7 +66,7 @@ class SteppedLoop:
         stepped = estimation.estimator_step(static.kind, s.est, sc, cfg.estimator)
         est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
         data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
-        return est, data, solver.shift(s.sol), key, jnp.sum(sc.valid)
+        return est, data, solver.shift(s.sol, run.horizon), key, jnp.sum(sc.valid)
 
     def _finish_impl(self, s: LoopState, est, warm, key, n_valid, sol, status, stats):
         static, run, cfg = self.static, self.run, self.static.cfg

@@ -46,9 +46,10 @@ def _parse(argv):
     p.add_argument("--duration", type=float, default=None, help="seconds per run (default 6.0)")
     p.add_argument("--amplitude", type=float, default=None, help="surface coefficient half-range [m] (0.05)")
     p.add_argument("--roughness", action="store_true", help="study amplitudes 0.025, 0.05, 0.10 m")
-    p.add_argument("--strategy", default="auto", choices=("auto", "pad", "group"),
+    p.add_argument("--strategy", default="auto", choices=("auto", "pad", "group", "bucket"),
                    help="pad: one batch per model, horizons padded; group: one per model and horizon; "
-                        "auto (default): group on a CPU, pad on a GPU")
+                        "bucket: horizons <= 5 and 6..20 share a padded batch, longer ones alone; "
+                        "auto (default): bucket on a CPU, pad on a GPU")
     p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
     p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
                    help="plant (default: the paper's double integrator)")

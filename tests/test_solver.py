@@ -515,3 +515,22 @@ def test_condensed_kkt_solver_matches_ipopt_and_riccati(small, kind):
     _check_objective(inst, s, kind, idx)
     _check_kkt(inst, s, kind, idx)
     np.testing.assert_allclose(np.asarray(stats.objective), np.asarray(s_ric["stats"].objective), rtol=1e-9)
+
+
+def test_shift_repeats_the_last_active_stage():
+    """shift(sol, n) moves stage k+1 to k and repeats stage n-1 (the last
+    active one) from n-1 on; n = N (or None) is the plain shift."""
+    N = 6
+    rng = np.random.default_rng(1)
+    sol = solver.Solution(*(jnp.asarray(rng.standard_normal((N, d))) for d in (6, 12, 6, 6, 12, 12)),
+                          jnp.asarray(1e-3))
+    plain = solver.shift(sol)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(solver.shift(sol, jnp.asarray(N)))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for n in (1, 2, 4):
+        sh = jax.jit(solver.shift)(sol, jnp.asarray(n))
+        for a, b in zip(jax.tree.leaves(sh)[:-1], jax.tree.leaves(sol)[:-1]):
+            a, b = np.asarray(a), np.asarray(b)
+            np.testing.assert_array_equal(a[:n - 1], b[1:n])
+            np.testing.assert_array_equal(a[n - 1:], np.broadcast_to(b[n - 1], a[n - 1:].shape))
+        assert float(sh.mu) == 1e-3

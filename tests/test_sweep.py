@@ -28,6 +28,16 @@ def test_plan_pad_and_group():
     grp = sw.plan(sweep, cfg, "group")
     assert sorted((g.static.kind, g.static.horizon) for g in grp) == sorted(
         (m, n) for m in ("rbfn", "quadratic") for n in (1, 5, 20))
+    bkt = sw.plan(jaxsf.default_sweep(), cfg, "bucket")
+    assert sorted({(g.static.horizon, tuple(sorted({k.horizon for k in g.keys}))) for g in bkt}) == [
+        (5, (1, 2, 5)), (20, (10, 15, 20)), (30, (30,)), (40, (40,)), (50, (50,))]
+    assert len(bkt) == 15 and sum(len(g.keys) for g in bkt) == 270
+    # a bucket pads to its largest unfinished horizon
+    part = sw.plan(jaxsf.SweepConfig(seeds=(0,), models=("quadratic",), horizons=(1, 2, 5)), cfg, "bucket",
+                   exclude=[sw.RunKey(0, "quadratic", 5)])
+    assert [(g.static.horizon, len(g.keys)) for g in part] == [(2, 2)]
+    assert sw.horizon_buckets((50, 3, 7, 21, 5), "bucket") == [(3, 5), (7,), (21,), (50,)]
+    assert sw.horizon_buckets((2, 1), "pad") == [(1, 2)] and sw.horizon_buckets((2, 1), "group") == [(1,), (2,)]
     excl = sw.plan(sweep, cfg, "pad", exclude=[sw.RunKey(0, "rbfn", 1)])
     assert len(excl[0].keys) == 5
     with pytest.raises(ValueError, match="strategy"):
@@ -101,9 +111,29 @@ def test_mapped_sweep_equals_single_runs(model):
     assert np.all(np.asarray(logs.mpc_status) == 0)
 
 
+@pytest.mark.parametrize("model,n,n_pad", [("ground_truth", 1, 5), ("rbfn", 2, 5)])
+def test_padded_closed_loop_equals_unpadded(model, n, n_pad):
+    """A run of horizon n in a program padded to n_pad stages (strategies
+    "pad" and "bucket") is the n-stage closed loop: 50 steps equal to 1e-10
+    in x and 1e-8 in u, with the same solver iterations.  (Measured: at
+    most 1.2e-13 and 2.4e-11.  Before the shift repeated the last *active*
+    stage, the padded N = 1 run was warm-started from a padding stage:
+    |du| 0.94 by step 50 and 57 % more iterations.)"""
+    cfg = jaxsf.default_config()
+    spline, frame = make_bspline(0, cfg.surface), surface_frame(cfg.surface)
+    run = sim.make_run(spline, frame, cfg, n, seed=0)
+    logs = [jax.jit(lambda r, h=h: sim.closed_loop(sim.LoopStatic(model, h, cfg), r, 50)[1])(run)
+            for h in (n, n_pad)]
+    a, b = logs
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(np.asarray(b.mpc_iterations), np.asarray(a.mpc_iterations))
+    assert np.all(np.asarray(b.mpc_status) == 0)
+
+
 def test_work_split_covers_every_run_once():
     sweep = jaxsf.default_sweep()
-    for strategy, n_tasks in (("group", 27), ("pad", 3)):
+    for strategy, n_tasks in (("group", 27), ("pad", 3), ("bucket", 15)):
         for w in (1, 2, 3, 8):
             parts = sw.work_split(sweep, strategy, w)
             assert len(parts) == w and sum(len(p) for p in parts) == n_tasks
