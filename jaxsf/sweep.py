@@ -2,7 +2,8 @@
 
 Recipe::
 
-    groups = plan(sweep_cfg, strategy)          # batches: per model ("pad") or per model and horizon ("group")
+    groups = plan(sweep_cfg, strategy)          # batches: per model ("pad"), per model and horizon
+                                                # ("group") or horizon bucket ("bucket")
     runs   = build_runs(group, cfg)             # stacked RunParams per group
     states, advance = _programs(groups, runs)   # one init + one advance program per group
     for chunk in time chunks:                   # progress bar + atomic checkpoint
@@ -15,8 +16,12 @@ inputs; see :func:`jaxsf.ocp.make_data`), so one batch holds all nine
 horizons and one program is compiled per model: the choice for a GPU, where
 a vmapped batch costs about as much as one run and fewer programs mean fewer
 sequential kernel chains.  ``strategy="group"`` compiles one program per
-(model, horizon): no padded flops, the choice for a CPU, where each run costs
-its own horizon's work (:func:`default_strategy`).
+(model, horizon): no padded flops, but 27 compilations.  ``strategy="bucket"``
+(the CPU default, :func:`default_strategy`) is in between: short horizons
+share a padded program (:data:`BUCKET_BOUNDS`), long ones, where padding
+would cost most, get their own.  A padded run equals the unpadded one to
+round-off (the warm start repeats the last active stage,
+:func:`jaxsf.solver.shift`).
 
 Inside a group the runs are either vmapped (``lanes=0``, GPU) or mapped one
 after another with ``lax.map`` (``lanes=1``, CPU: a vmapped solver loop runs
@@ -442,11 +447,15 @@ def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 6
 
     A task is a SweepConfig with all seeds of one model and the horizons of
     one of its programs (:func:`horizon_buckets`): one program to compile
-    and its runs.
-    Tasks go longest first to the least-loaded worker, by an estimated cost
-    of 20 s compilation plus, per run, n_steps x (0.3 + 0.25 N_max) ms (the
-    CPU's per-step time, roughly).  Deterministic: a resumed sweep gives
-    each worker the same tasks (and so its own checkpoint back).
+    and its runs.  Tasks go longest first to the least-loaded worker, by an
+    estimated cost of 20 s compilation plus, per run, n_steps x f_model x
+    (0.3 + 0.25 N) ms with N the run's own (active) horizon and f_model =
+    1.0 (quadratic), 1.2 (ground truth), 1.2 + 0.5 ms / (0.3 + 0.25 N)
+    (RBFN: its estimator costs more) -- the CPU's per-step time in relative
+    terms, fitted to the worker logs of docs/results/cpu_sweep_v5 (a padded
+    run costs about what its active horizon does: the solver iterations
+    follow the active problem).  Deterministic: a resumed sweep gives each
+    worker the same tasks (and so its own checkpoint back).
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
@@ -455,8 +464,12 @@ def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 6
     tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=hs) for m in sweep.models
              for hs in horizon_buckets(sweep.horizons, strategy)]
 
+    def per_step_ms(model, n):
+        base = 0.3 + 0.25 * n
+        return {"quadratic": base, "ground_truth": 1.2 * base}.get(model, 1.2 * base + 0.5)
+
     def cost(t):
-        return 20.0 + len(t.seeds) * n_steps * (0.3 + 0.25 * max(t.horizons)) * 1e-3 * len(t.horizons)
+        return 20.0 + len(t.seeds) * n_steps * 1e-3 * sum(per_step_ms(t.models[0], n) for n in t.horizons)
 
     load = [0.0] * workers
     out: List[List[SweepConfig]] = [[] for _ in range(workers)]

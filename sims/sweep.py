@@ -9,13 +9,16 @@ sweep resumes from DIR/checkpoint.npz when rerun with the same command.
 (DIR/amp_<A>/...) and prints which model and horizon suit which surface.
 
 Execution defaults follow the backend.  CPU: one worker process per core
-(DIR/workers/w<i>.log, .json), one program per (model, horizon), runs one
-after another (``--lanes 1``), Riccati QP solves; measured on a 2-core x86_64
-CPU: 270 runs in 727 s from an empty compilation cache, against about 2 h
-(extrapolated from its first 50 steps) for one process vmapping each
-model's 90 padded runs.  GPU: one process,
-one vmapped program per model (``--strategy pad --lanes 0``), condensed QP
-solves (``--kkt-solver condensed``).
+(DIR/workers/w<i>.log, .json), one program per model and horizon bucket
+(``--strategy bucket``: N <= 5 and 6..20 share a padded program), runs one
+after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
+x86_64 CPU, 270 runs from an empty compilation cache: 450.5 s (15 programs,
+YNNPACK fusions off, see jaxsf/__init__.py); 727 s with one program per
+(model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
+steps) for one process vmapping each model's 90 padded runs.  GPU: one
+process, one vmapped program per model (``--strategy pad --lanes 0``),
+condensed QP solves (``--kkt-solver condensed``); one H100: 144.3 s (three
+worker processes sharing the GPU: 158.1 s, so the default stays one).
 """
 from __future__ import annotations
 
@@ -180,6 +183,12 @@ def one_sweep(args, cfg, sweep, out):
             "kkt_solver": cfg.mpc.kkt_solver,
             "lanes": lanes, "host_max_rss_mib": max([_max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
+    # With workers the programs ran in the workers: peak device memory is the
+    # largest of any process's (each process has its own allocations).
+    peaks = [w.get("device_peak_bytes_in_use") for w in workers] + [meta.get("device_peak_bytes_in_use")]
+    peaks = [p for p in peaks if p is not None]
+    if peaks:
+        meta["device_peak_bytes_in_use"] = max(peaks)
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {computed} runs in {wall:.1f} s (first call incl. compilation {first_call:.1f} s"
           + (f"; {len(workers)} worker processes" if workers else "")
@@ -213,12 +222,21 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     processes of one XLA CPU device each, wait for them with a progress bar
     over finished runs, and return each worker's summary.
 
-    Why processes: on a CPU most of a cold sweep is XLA compilation (about
-    15-40 s per program, 27 programs), which holds the GIL, so threads do not
-    overlap it (measured); processes compile and run on all cores.  Each
-    worker stores its finished runs in the shared run store and keeps its
-    own checkpoint, so an interrupted sweep resumes with the same command.
+    Why processes: on a CPU much of a cold sweep is XLA compilation (about
+    13-30 s per program), which holds the GIL, so threads do not overlap it
+    (measured); processes compile and run on all cores.
+
+    The tasks are not split in advance: every worker takes the longest task
+    not yet taken (list scheduling, longest first; a task is claimed by
+    creating its file in ``workers/claims_<token>/`` exclusively, the token
+    new for every sweep process, so workers left over from a killed sweep
+    cannot claim for this one).  Estimated costs only order the tasks, so a
+    worker that drew cheap tasks takes more.  Finished runs go to the shared
+    run store and each task keeps its own checkpoint
+    (``checkpoint_<task>.npz``), so an interrupted sweep resumes with the
+    same command, whichever worker picks a task up.
     """
+    import shutil
     import subprocess
 
     from tqdm.auto import tqdm
@@ -234,9 +252,14 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     os.makedirs(wdir, exist_ok=True)
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1").strip()
+    for d in os.listdir(wdir):  # claims of an earlier (killed) sweep
+        if d.startswith("claims_"):
+            shutil.rmtree(os.path.join(wdir, d), ignore_errors=True)
+    token = f"{os.getpid()}_{time.time_ns()}"
+    os.makedirs(os.path.join(wdir, f"claims_{token}"))
     procs = []
     for i in range(n):
-        spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r}"
+        spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r} {token}"
         cmd = [sys.executable, "-m", "sims.sweep", *args.argv, "--worker", spec, "--no-progress"]
         log = open(os.path.join(wdir, f"w{i}.log"), "w")
         procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
@@ -253,6 +276,7 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
         bar.close()
         for _, log in procs:
             log.close()
+        shutil.rmtree(os.path.join(wdir, f"claims_{token}"), ignore_errors=True)
     bad = [i for i, (p, _) in enumerate(procs) if p.returncode != 0]
     if bad:
         tails = []
@@ -295,11 +319,13 @@ def _exit_with_parent():
 
 def worker_main(args) -> int:
     """A worker process: run its share of the tasks, one program at a time."""
+    from jaxsf import report
     from jaxsf.sweep import atomic_write_json, run_sweep, work_split
 
     _exit_with_parent()
-    spec, out, amp = args.worker.split(" ")
+    spec, out, amp, token = args.worker.split(" ")
     i, n = (int(v) for v in spec.split("/"))
+    claims = os.path.join(out, "workers", f"claims_{token}")
     with open(os.path.join(out, "workers", f"w{i}.pid"), "w") as f:
         f.write(str(os.getpid()))
     cfg, sweep = configs(args, amplitude=float(amp))
@@ -307,9 +333,14 @@ def worker_main(args) -> int:
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     t0 = time.perf_counter()
     tasks = []
-    for task in work_split(sweep, strategy, n, cfg.sim.n_steps)[i]:
+    for task in work_split(sweep, strategy, 1, cfg.sim.n_steps)[0]:  # longest first
+        name = f"{task.models[0]}_N{'-'.join(str(h) for h in task.horizons)}"
+        try:  # claim the task: exactly one worker creates its file
+            os.close(os.open(os.path.join(claims, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            continue
         res = run_sweep(task, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant, progress=False,
-                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_w{i}.npz")
+                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_{name}.npz")
         for p in res.problems:
             print("note:", p)
         tasks.append({"models": list(task.models), "horizons": list(task.horizons), "computed": res.computed,
@@ -320,6 +351,7 @@ def worker_main(args) -> int:
     atomic_write_json(os.path.join(out, "workers", f"w{i}.json"),
                       {"worker": i, "wall_s": wall, "computed": sum(t["computed"] for t in tasks),
                        "max_rss_mib": _max_rss_mib(),
+                       "device_peak_bytes_in_use": report.device_memory().get("peak_bytes_in_use"),
                        "first_call_s": sum(t["first_call_s"] for t in tasks), "tasks": tasks})
     return 0
 

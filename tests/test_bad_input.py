@@ -295,7 +295,7 @@ def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
     wdir = os.path.join(out, "workers")
     t0 = time.time()
     def checkpointed():
-        return os.path.isdir(out) and any(f.startswith("checkpoint_w") for f in os.listdir(out))
+        return os.path.isdir(out) and any(f.startswith("checkpoint_") for f in os.listdir(out))
 
     while not checkpointed():
         assert p.poll() is None, "the sweep ended before a worker checkpoint:\n" + p.stdout.read()

@@ -124,3 +124,35 @@ def test_garbage_raises_valueerror_or_constructs(data):
         return
     # Constructed: it must be hashable (static jit argument) and equal to a copy.
     assert hash(obj) == hash(dataclasses.replace(obj))
+
+
+def _xla_flags_after_import(**env):
+    import os
+    import subprocess
+    import sys
+
+    e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSF_KEEP_XLA_FLAGS")}
+    e.update(env)
+    code = "import os, jaxsf; print(repr(os.environ.get('XLA_FLAGS')))"
+    out = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return eval(out.stdout.strip().splitlines()[-1])
+
+
+def test_import_switches_off_ynn_fusions_unless_told_otherwise():
+    """``import jaxsf`` adds --xla_cpu_experimental_ynn_fusion_type= (the CPU
+    speed setting of jaxsf/__init__.py) on a jaxlib known to have the flag,
+    keeps other flags, and leaves XLA_FLAGS alone when it already sets that
+    flag or JAXSF_KEEP_XLA_FLAGS is set."""
+    from importlib import metadata
+
+    from jaxsf import _YNN_FLAG_JAXLIB
+
+    known = tuple(int(v) for v in metadata.version("jaxlib").split(".")[:2]) in _YNN_FLAG_JAXLIB
+    flag = "--xla_cpu_experimental_ynn_fusion_type="
+    assert _xla_flags_after_import() == (flag if known else None)
+    got = _xla_flags_after_import(XLA_FLAGS="--xla_cpu_enable_fast_math=false")
+    assert got == ("--xla_cpu_enable_fast_math=false " + flag if known else "--xla_cpu_enable_fast_math=false")
+    mine = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
+    assert _xla_flags_after_import(XLA_FLAGS=mine) == mine
+    assert _xla_flags_after_import(JAXSF_KEEP_XLA_FLAGS="1") is None

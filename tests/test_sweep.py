@@ -174,7 +174,10 @@ def test_cli_workers_equal_one_process_and_resume(tmp_path):
     assert "2 worker processes" in out2 and len(two["meta"]["workers"]) == 2
     assert all(w["max_rss_mib"] > 50 for w in two["meta"]["workers"])  # a JAX process holds > 50 MiB
     assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w0.pid", "w1.json", "w1.log",
-                                                                  "w1.pid"]
+                                                                  "w1.pid"]  # the claims folder is gone
+    # every task (program) was run by exactly one worker, whichever claimed it first
+    ran = [(t["models"][0], tuple(t["horizons"])) for w in two["meta"]["workers"] for t in w["tasks"]]
+    assert sorted(ran) == [("quadratic", (1,)), ("quadratic", (2,))]
     j1 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in one["runs"]}
     j2 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in two["runs"]}
     assert j1.keys() == j2.keys() and len(j1) == 2
