@@ -131,8 +131,9 @@ def claims(records: Sequence[Dict], timing: Optional[Dict] = None, limits=(1.0, 
         worst = max(v["p95_ms"] for m in timing["mpc"].values() for v in m.values())
         est = timing.get("estimator", {})
         worst_e = max((v["p95_ms"] for v in est.values()), default=float("nan"))
+        e_txt = f"worst p95 estimator {worst_e:.3g} ms" if est else "estimator not timed (sims.bench_estimator)"
         rows.append({"claim": "5. MPC time < 10 ms per step; estimator < 5 ms",
-                     "measured": f"worst p95 MPC {worst:.3g} ms, worst p95 estimator {worst_e:.3g} ms "
+                     "measured": f"worst p95 MPC {worst:.3g} ms, {e_txt} "
                                  f"({timing.get('machine', 'this machine')})",
                      "holds": bool(worst < 10.0 and (not est or worst_e < 5.0))})
     else:

@@ -268,6 +268,9 @@ def test_sweep_reads_the_timing_json_bench_mpc_writes(tmp_path):
            "max_abs_qd": 0.5, "fallbacks": 0}
     c5 = report.claims([rec], t)[-1]
     assert c5["holds"] is False and "12" in c5["measured"]  # worst p95 12 ms > 10 ms
+    assert "estimator not timed" in c5["measured"] and "nan" not in c5["measured"]
+    t["estimator"] = {"rbfn": {"median_ms": 1.0, "p95_ms": 2.5}}
+    assert "worst p95 estimator 2.5 ms" in report.claims([rec], t)[-1]["measured"]
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"latency": "x"}))
     with pytest.raises(ValueError, match="latency"):
