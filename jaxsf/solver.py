@@ -159,14 +159,12 @@ def shift(sol: Solution, horizon=None) -> Solution:
     (zero input, zero multipliers).
     """
     N = sol.U.shape[0]
-    if horizon is None:
-        def sh(a):
-            return jnp.concatenate([a[1:], a[-1:]], axis=0)
-    else:
-        idx = jnp.minimum(jnp.arange(N) + 1, jnp.clip(horizon, 1, N) - 1)
+    n = N if horizon is None else jnp.clip(horizon, 1, N)
+    idx = jnp.minimum(jnp.arange(N) + 1, n - 1)
 
-        def sh(a):
-            return a[idx]
+    def sh(a):
+        return a[idx]
+
     return Solution(sh(sol.U), sh(sol.X), sh(sol.zl_u), sh(sol.zu_u), sh(sol.zl_x), sh(sol.zu_x), sol.mu)
 
 

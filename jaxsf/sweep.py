@@ -30,7 +30,7 @@ until its slowest lane converges and its batched ops vectorise poorly); see
 ``shard_map`` (every device runs its own runs and its own solver loops, so
 results do not depend on how the runs are split); several processes can
 share one output folder, each running a share of the groups
-(:func:`work_split`, the ``--workers`` option of :mod:`sims.sweep`).
+(:func:`sweep_tasks`, the ``--workers`` option of :mod:`sims.sweep`).
 """
 from __future__ import annotations
 
@@ -442,25 +442,21 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
     return [RunKey(s, m, n) for m in sweep.models for n in sweep.horizons for s in sweep.seeds]
 
 
-def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 600) -> List[List[SweepConfig]]:
-    """Split a sweep into tasks for ``workers`` processes.
+def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600) -> List[SweepConfig]:
+    """The sweep's tasks, longest first.
 
     A task is a SweepConfig with all seeds of one model and the horizons of
     one of its programs (:func:`horizon_buckets`): one program to compile
-    and its runs.  Tasks go longest first to the least-loaded worker, by an
-    estimated cost of 20 s compilation plus, per run, n_steps x f_model x
-    (0.3 + 0.25 N) ms with N the run's own (active) horizon and f_model =
-    1.0 (quadratic), 1.2 (ground truth), 1.2 + 0.5 ms / (0.3 + 0.25 N)
-    (RBFN: its estimator costs more) -- the CPU's per-step time in relative
-    terms, fitted to the worker logs of docs/results/cpu_sweep_v5 (a padded
-    run costs about what its active horizon does: the solver iterations
-    follow the active problem).  Deterministic: a resumed sweep gives each
-    worker the same tasks (and so its own checkpoint back).
+    and its runs.  Worker processes take them in this order, each the next
+    one not yet taken (``sims.sweep``), so the order only has to put long
+    tasks first.  Estimated cost: 20 s compilation plus, per run,
+    n_steps x (0.3 + 0.25 N) ms x 1.0 (quadratic) or 1.2 (ground truth,
+    RBFN), + 0.5 ms per step for the RBFN's estimator, with N the run's own
+    (active) horizon: a padded run costs about what its active horizon does,
+    since the solver iterations follow the active problem.  These are the
+    CPU's per-step times in relative terms, roughly (within 0.5-0.76x of the
+    worker logs of docs/results/cpu_sweep_v5).  Deterministic.
     """
-    if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=hs) for m in sweep.models
              for hs in horizon_buckets(sweep.horizons, strategy)]
 
@@ -471,13 +467,12 @@ def work_split(sweep: SweepConfig, strategy: str, workers: int, n_steps: int = 6
     def cost(t):
         return 20.0 + len(t.seeds) * n_steps * 1e-3 * sum(per_step_ms(t.models[0], n) for n in t.horizons)
 
-    load = [0.0] * workers
-    out: List[List[SweepConfig]] = [[] for _ in range(workers)]
-    for t in sorted(tasks, key=cost, reverse=True):
-        w = min(range(workers), key=lambda i: (load[i], i))
-        out[w].append(t)
-        load[w] += cost(t)
-    return out
+    return sorted(tasks, key=cost, reverse=True)
+
+
+def task_name(task: SweepConfig) -> str:
+    """File-name id of a :func:`sweep_tasks` task, e.g. ``rbfn_N10-15-20``."""
+    return f"{task.models[0]}_N{'-'.join(str(h) for h in task.horizons)}"
 
 
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",

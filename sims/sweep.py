@@ -149,7 +149,7 @@ def _execution(args):
 def one_sweep(args, cfg, sweep, out):
     from jaxsf import report
     from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
-                             default_lanes, default_strategy, run_sweep, work_split)
+                             run_sweep, sweep_tasks)
     import jax
 
     report.ensure_dir(out)
@@ -159,7 +159,7 @@ def one_sweep(args, cfg, sweep, out):
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
     sensor = _plant_name(args.sensor)
     strategy, lanes = _execution(args)
-    tasks = work_split(sweep, strategy, 1)[0]
+    tasks = sweep_tasks(sweep, strategy)
     default_workers = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
     n_workers = min(len(tasks), args.workers or default_workers)
     workers = []
@@ -218,7 +218,7 @@ def one_sweep(args, cfg, sweep, out):
 
 
 def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
-    """Run the sweep's tasks (:func:`jaxsf.sweep.work_split`) in ``n`` worker
+    """Run the sweep's tasks (:func:`jaxsf.sweep.sweep_tasks`) in ``n`` worker
     processes of one XLA CPU device each, wait for them with a progress bar
     over finished runs, and return each worker's summary.
 
@@ -318,13 +318,14 @@ def _exit_with_parent():
 
 
 def worker_main(args) -> int:
-    """A worker process: run its share of the tasks, one program at a time."""
+    """A worker process: take the longest task no other worker has taken,
+    run it, repeat (one program at a time)."""
     from jaxsf import report
-    from jaxsf.sweep import atomic_write_json, run_sweep, work_split
+    from jaxsf.sweep import atomic_write_json, run_sweep, sweep_tasks, task_name
 
     _exit_with_parent()
     spec, out, amp, token = args.worker.split(" ")
-    i, n = (int(v) for v in spec.split("/"))
+    i = int(spec.split("/")[0])
     claims = os.path.join(out, "workers", f"claims_{token}")
     with open(os.path.join(out, "workers", f"w{i}.pid"), "w") as f:
         f.write(str(os.getpid()))
@@ -333,8 +334,8 @@ def worker_main(args) -> int:
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     t0 = time.perf_counter()
     tasks = []
-    for task in work_split(sweep, strategy, 1, cfg.sim.n_steps)[0]:  # longest first
-        name = f"{task.models[0]}_N{'-'.join(str(h) for h in task.horizons)}"
+    for task in sweep_tasks(sweep, strategy, cfg.sim.n_steps):  # longest first
+        name = task_name(task)
         try:  # claim the task: exactly one worker creates its file
             os.close(os.open(os.path.join(claims, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:

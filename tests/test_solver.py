@@ -524,9 +524,10 @@ def test_shift_repeats_the_last_active_stage():
     rng = np.random.default_rng(1)
     sol = solver.Solution(*(jnp.asarray(rng.standard_normal((N, d))) for d in (6, 12, 6, 6, 12, 12)),
                           jnp.asarray(1e-3))
-    plain = solver.shift(sol)
-    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(solver.shift(sol, jnp.asarray(N)))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for sh in (solver.shift(sol), solver.shift(sol, jnp.asarray(N))):
+        for a, b in zip(jax.tree.leaves(sh)[:-1], jax.tree.leaves(sol)[:-1]):
+            b = np.asarray(b)
+            np.testing.assert_array_equal(np.asarray(a), np.concatenate([b[1:], b[-1:]]))
     for n in (1, 2, 4):
         sh = jax.jit(solver.shift)(sol, jnp.asarray(n))
         for a, b in zip(jax.tree.leaves(sh)[:-1], jax.tree.leaves(sol)[:-1]):

@@ -131,23 +131,20 @@ def test_padded_closed_loop_equals_unpadded(model, n, n_pad):
     assert np.all(np.asarray(b.mpc_status) == 0)
 
 
-def test_work_split_covers_every_run_once():
+def test_sweep_tasks_cover_every_run_once_longest_first():
     sweep = jaxsf.default_sweep()
     for strategy, n_tasks in (("group", 27), ("pad", 3), ("bucket", 15)):
-        for w in (1, 2, 3, 8):
-            parts = sw.work_split(sweep, strategy, w)
-            assert len(parts) == w and sum(len(p) for p in parts) == n_tasks
-            keys = [k for part in parts for t in part for k in sw.all_keys(t)]
-            assert sorted(keys) == sorted(sw.all_keys(sweep))  # each run exactly once
-            assert sw.work_split(sweep, strategy, w) == parts  # deterministic (resume finds its checkpoint)
-    # longest first: the three N = 50 tasks are not all on one of two workers
-    a, b = sw.work_split(sweep, "group", 2)
-    n50 = [sum(50 in t.horizons for t in part) for part in (a, b)]
-    assert min(n50) >= 1, n50
-    with pytest.raises(ValueError, match="workers"):
-        sw.work_split(sweep, "group", 0)
+        tasks = sw.sweep_tasks(sweep, strategy)
+        assert len(tasks) == n_tasks and len({sw.task_name(t) for t in tasks}) == n_tasks
+        keys = [k for t in tasks for k in sw.all_keys(t)]
+        assert sorted(keys) == sorted(sw.all_keys(sweep))  # each run exactly once
+        assert sw.sweep_tasks(sweep, strategy) == tasks  # deterministic
+    # longest first: the three N = 50 programs lead, the N <= 5 buckets come last
+    tasks = sw.sweep_tasks(sweep, "bucket")
+    assert {t.horizons for t in tasks[:3]} <= {(50,), (10, 15, 20)}, [t.horizons for t in tasks[:3]]
+    assert {t.horizons for t in tasks[-3:]} == {(1, 2, 5)}
     with pytest.raises(ValueError, match="strategy"):
-        sw.work_split(sweep, "spread", 2)
+        sw.sweep_tasks(sweep, "spread")
 
 
 def test_cli_workers_equal_one_process_and_resume(tmp_path):
