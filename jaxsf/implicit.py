@@ -45,7 +45,7 @@ solver's convexified or Gauss-Newton model: the implicit function theorem
 needs the true Hessian, and only then is the gradient exact (the tests
 compare it with a converged unrolled Newton solve).  At a strict local
 minimum the reduced Hessian is positive definite, which is exactly the
-condition for every Riccati pivot to be (Cholesky succeeds).  If a pivot is
+condition for every Riccati pivot to be positive.  If a pivot is
 not (a saddle, a degenerate point), the adjoint falls back to the
 Gauss-Newton Hessian, always positive definite: the gradient is then an
 approximation, but finite.

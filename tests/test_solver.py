@@ -453,6 +453,28 @@ def test_riccati_unroll_changes_nothing_but_speed(unroll):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-12 * np.max(np.abs(np.asarray(a)))
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=hst.integers(1, 8), m=hst.integers(1, 14), seed=hst.integers(0, 2**31 - 1),
+       log_cond=hst.floats(0.0, 8.0))
+def test_spd_solve_small_matches_numpy(n, m, seed, log_cond):
+    """The Riccati pivot solve (Gauss-Jordan without pivoting) against
+    numpy.linalg.solve on random SPD matrices with condition numbers up to
+    1e8: relative error below 1e-15 * cond * 1e3 (backward stable); the
+    solution of an indefinite matrix (a negative pivot) is all NaN."""
+    rng = np.random.default_rng(seed)
+    V, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    H = (V * np.logspace(0.0, -log_cond, n)) @ V.T
+    H = 0.5 * (H + H.T)
+    rhs = rng.normal(size=(n, m))
+    x = np.asarray(jax.jit(solver.spd_solve_small)(jnp.asarray(H), jnp.asarray(rhs)))
+    ref = np.linalg.solve(H, rhs)
+    assert np.max(np.abs(x - ref)) <= 1e3 * 1e-16 * 10.0 ** log_cond * np.max(np.abs(ref))
+    if n >= 2:
+        Hi = H - 2.0 * np.max(np.linalg.eigvalsh(H)) * np.outer(V[:, 0], V[:, 0])  # one negative eigenvalue
+        xi = np.asarray(solver.spd_solve_small(jnp.asarray(Hi), jnp.asarray(rhs)))
+        assert np.all(np.isnan(xi))
+
+
 def _random_lq(rng, n, indefinite=False):
     G = rng.normal(size=(n, 12, 12))
     Q = np.einsum("nij,nkj->nik", G, G) + 1e-3 * np.eye(12)
