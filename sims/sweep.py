@@ -12,8 +12,8 @@ Execution defaults follow the backend.  CPU: one worker process per core
 (DIR/workers/w<i>.log, .json), one program per model and horizon bucket
 (``--strategy bucket``: N <= 5 and 6..20 share a padded program), runs one
 after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
-x86_64 CPU, 270 runs from an empty compilation cache: 426.5 s (15 programs,
-YNNPACK fusions off, see jaxsf/__init__.py), 290.3 s with a warm cache; 727 s with one program per
+x86_64 CPU, 270 runs from an empty compilation cache: 390.4 s (15 programs,
+YNNPACK fusions off, see jaxsf/__init__.py), 252.2 s with a warm cache; 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
 steps) for one process vmapping each model's 90 padded runs.  GPU: one
 process, one vmapped program per model (``--strategy pad --lanes 0``),
