@@ -1,0 +1,207 @@
+"""Where a sweep step's time goes on an accelerator (or a CPU).
+
+``python -m sims.profile_gpu PART [--kkt-solver K] [--models M ...] [--out DIR]``
+
+Parts (several may be given; each prints lines tagged with its name):
+
+* ``micro``: the dense kernels of the condensed QP step, jitted and batched
+  as the sweep batches them (B = 270 problems, N = 50): Cholesky of the
+  300 x 300 reduced Hessian, its two triangular solves, LU, and the whole
+  ``condensed_solve`` and ``riccati_solve`` (unroll 1, 5, 10, 50); median of
+  10 calls after a warm-up.
+* ``loop``: one padded program per model (strategy pad, lanes 0, the GPU
+  sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
+  interior-point iterations per step (the vmapped loop runs the *largest*
+  count of its batch), ms per such iteration.
+* ``trace``: a ``jax.profiler`` trace of 5 steps of the first model's padded
+  program; device kernel time summed by kernel name (:func:`aggregate_trace`)
+  against the wall time, i.e. whether the step is bound by kernel time or by
+  the host (launches, loop predicates).  The profiler's own overhead inflates
+  the wall time, not the kernel times.
+
+Measured on one H100 (docs/results/h100_session6/profile.txt): device busy
+255.7 ms in 5 RBFN steps (90 runs, N = 50, condensed), about what a step
+takes without the profiler (~51 of ~58 ms), so the GPU sweep is bound by
+kernel time, spread over many small kernels; the largest are cuBLAS batched
+triangular solves (21 %) and cuSOLVER batched Cholesky (18 %).  XLA's
+while-loop command buffers (``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``)
+changed a batched solve by 3 %.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import time
+from typing import Dict
+
+import numpy as np
+
+PARTS = ("micro", "loop", "trace")
+
+
+def aggregate_trace(path: str, device_tag: str = "/device:") -> Dict:
+    """Sum the complete ("X") events of a Chrome/Perfetto trace JSON (``.gz``
+    or plain) by process/thread and, for processes whose name contains
+    ``device_tag``, by event name.
+
+    Returns {"threads": [(process, thread, events, busy_us)], "kernels":
+    [(name, count, total_us)] (largest first), "device_events": int,
+    "device_busy_us": float}.  Busy time is the sum of durations (kernels on
+    one stream do not overlap, so on one stream it is the busy time).
+    """
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pname, tname = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            pname[e["pid"]] = e["args"]["name"]
+        elif e.get("ph") == "M" and e.get("name") == "thread_name":
+            tname[(e["pid"], e["tid"])] = e["args"]["name"]
+    threads, kernels = {}, {}
+    for e in events:
+        if e.get("ph") != "X":
+            continue
+        p = pname.get(e["pid"], str(e["pid"]))
+        t = tname.get((e["pid"], e.get("tid")), str(e.get("tid")))
+        dur = float(e.get("dur", 0.0))
+        acc = threads.setdefault((p, t), [0, 0.0])
+        acc[0] += 1
+        acc[1] += dur
+        if device_tag in p:
+            k = kernels.setdefault(e["name"], [0, 0.0])
+            k[0] += 1
+            k[1] += dur
+    return dict(
+        threads=sorted(((p, t, c, d) for (p, t), (c, d) in threads.items()), key=lambda r: -r[3]),
+        kernels=sorted(((n, c, d) for n, (c, d) in kernels.items()), key=lambda r: -r[2]),
+        device_events=sum(c for c, _ in kernels.values()),
+        device_busy_us=sum(d for _, d in kernels.values()),
+    )
+
+
+def _median_ms(f, *args, repeats: int = 10) -> float:
+    import jax
+
+    jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def micro(batch: int = 270, N: int = 50):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsf import solver
+
+    n = 6 * N
+    key = jax.random.PRNGKey(0)
+    A = jax.random.normal(key, (batch, n, n)) / np.sqrt(n)
+    H = A @ jnp.swapaxes(A, 1, 2) + jnp.eye(n)
+    g = jax.random.normal(key, (batch, n, 1))
+    chol = jax.jit(jnp.linalg.cholesky)
+    L = chol(H)
+    trsm = jax.jit(lambda L, g: jax.scipy.linalg.solve_triangular(L, g, lower=True))
+    both = jax.jit(lambda H, g: jax.scipy.linalg.solve_triangular(
+        jnp.linalg.cholesky(H), jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(H), g, lower=True),
+        lower=True, trans="T"))
+    lu = jax.jit(jnp.linalg.solve)
+    print(f"micro cholesky B={batch} {n}x{n}: {_median_ms(chol, H):.3f} ms; one trsm {_median_ms(trsm, L, g):.3f} ms;"
+          f" cholesky + 2 trsm {_median_ms(both, H, g):.3f} ms; LU solve {_median_ms(lu, H, g):.3f} ms", flush=True)
+    Q = jax.random.normal(key, (batch, N, 12, 12))
+    Q = Q @ jnp.swapaxes(Q, -1, -2) + jnp.eye(12)
+    q, R, r = jax.random.normal(key, (batch, N, 12)), jnp.ones((batch, N, 6)), jax.random.normal(key, (batch, N, 6))
+    fc = jax.jit(jax.vmap(lambda *a: solver.condensed_solve(0.01, *a)))
+    line = f"micro condensed_solve B={batch} N={N}: {_median_ms(fc, Q, q, R, r):.3f} ms; riccati_solve"
+    for u in (1, 5, 10, 50):
+        fr = jax.jit(jax.vmap(lambda *a, u=u: solver.riccati_solve(0.01, *a, unroll=u)))
+        line += f" unroll {u} {_median_ms(fr, Q, q, R, r):.3f} ms;"
+    print(line, flush=True)
+
+
+def _group_program(model: str, kkt: str, chunk: int, steps: int):
+    from jaxsf import config
+    from jaxsf import sweep as sw
+
+    cfg0 = config.default_config()
+    cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, kkt_solver=kkt),
+                       sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
+    g = sw.plan(config.SweepConfig(models=(model,)), cfg, "pad")[0]
+    runs = sw.build_runs(g, cfg)
+    return runs, sw.make_init((g,), 0)((runs,)), sw.make_advance((g,), chunk, 0)
+
+
+def loop(models, kkt: str, chunk: int = 25):
+    import jax
+
+    for model in models:
+        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk)
+        t0 = time.perf_counter()
+        s, _ = jax.block_until_ready(adv((runs,), s))
+        t_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        s, logs = jax.block_until_ready(adv((runs,), s))
+        t = time.perf_counter() - t0
+        it = np.asarray(logs[0].mpc_iterations)  # (runs, steps)
+        mx = it.max(axis=0).sum()
+        print(f"loop {kkt} {model}: {it.shape[0]} runs, compile + first {t_first:.1f} s; {1e3 * t / chunk:.2f} ms/step;"
+              f" largest iterations/step {mx / chunk:.1f} (mean {it.mean():.1f}); {1e3 * t / mx:.3f} ms per iteration",
+              flush=True)
+
+
+def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20):
+    import jax
+
+    runs, s, adv = _group_program(model, kkt, steps, 2 * steps)
+    s, _ = jax.block_until_ready(adv((runs,), s))
+    d = os.path.join(out, f"trace_{model}_{kkt}")
+    t0 = time.perf_counter()
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        s, logs = jax.block_until_ready(adv((runs,), s))
+    wall = time.perf_counter() - t0
+    files = sorted(glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True))
+    if not files:
+        print(f"trace: no perfetto trace written under {d}")
+        return
+    agg = aggregate_trace(files[-1])
+    mx = int(np.asarray(logs[0].mpc_iterations).max(axis=0).sum())
+    print(f"trace {model} {kkt}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations (largest per step)"
+          f" {mx}; device events {agg['device_events']}, device busy {agg['device_busy_us'] / 1e3:.1f} ms")
+    for p, t, c, us in agg["threads"][:6]:
+        print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
+    for name, c, us in agg["kernels"][:top]:
+        print(f"trace kernel {us / 1e3:8.2f} ms {c:7d}x {name[:90]}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("parts", nargs="+", choices=PARTS)
+    ap.add_argument("--kkt-solver", default="condensed", choices=("condensed", "riccati"))
+    ap.add_argument("--models", nargs="+", default=["ground_truth", "quadratic", "rbfn"])
+    ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
+    args = ap.parse_args(argv)
+    import jax
+
+    import jaxsf  # noqa: F401  (float64)
+
+    print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
+    for part in args.parts:
+        if part == "micro":
+            micro()
+        elif part == "loop":
+            loop(args.models, args.kkt_solver)
+        else:
+            trace(args.models[0], args.kkt_solver, args.out)
+
+
+if __name__ == "__main__":
+    main()
