@@ -8,12 +8,13 @@ sweep resumes from DIR/checkpoint.npz when rerun with the same command.
 ``--roughness`` runs the whole sweep at amplitudes 0.025, 0.05 and 0.10 m
 (DIR/amp_<A>/...) and prints which model and horizon suit which surface.
 
-Execution defaults follow the backend.  CPU: one worker process per core
-(DIR/workers/w<i>.log, .json), one program per model and horizon bucket
+Execution defaults follow the backend.  CPU: one worker process per core,
+pinned to it (DIR/workers/w<i>.log, .json; :func:`worker_cpus`), one program per model and horizon bucket
 (``--strategy bucket``: N <= 5 and 6..20 share a padded program), runs one
 after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
-x86_64 CPU, 270 runs from an empty compilation cache: 390.4 s (15 programs,
-YNNPACK fusions off, see jaxsf/__init__.py), 252.2 s with a warm cache; 727 s with one program per
+x86_64 CPU, 270 runs from an empty compilation cache: 374.4 s (15 programs,
+YNNPACK fusions off, see jaxsf/__init__.py), 226.2 s with a warm cache (unpinned
+workers: 390.4 s and 252.2 s); 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
 steps) for one process vmapping each model's 90 padded runs.  GPU: one
 process, one vmapped program per model (``--strategy pad --lanes 0``),
@@ -29,9 +30,16 @@ import platform
 import sys
 import time
 
-import numpy as np
+# A worker process pins itself to the cores its parent chose (worker_cpus)
+# before numpy or jax start any thread: threads inherit the affinity of the
+# thread that creates them.  (Not a Popen preexec_fn: that forks a process
+# whose parent runs JAX's threads.)
+if os.environ.get("JAXSF_WORKER_CPUS") and hasattr(os, "sched_setaffinity"):
+    os.sched_setaffinity(0, {int(c) for c in os.environ["JAXSF_WORKER_CPUS"].split(",")})
 
-from sims.common import add_solver_options, apply_solver_options, use_all_cpu_cores
+import numpy as np  # noqa: E402
+
+from sims.common import add_solver_options, apply_solver_options, use_all_cpu_cores  # noqa: E402
 
 use_all_cpu_cores()  # before jax is imported
 
@@ -68,6 +76,8 @@ def _parse(argv):
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, each compiling and running its share of the (model, horizon) "
                         "programs on one core (default: one per core on a CPU, 1 on a GPU)")
+    p.add_argument("--no-pin", dest="pin", action="store_false",
+                   help="do not pin worker processes to their own cores (default: pinned, see worker_cpus)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # internal: "i/K OUT AMPLITUDE"
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -258,11 +268,16 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     token = f"{os.getpid()}_{time.time_ns()}"
     os.makedirs(os.path.join(wdir, f"claims_{token}"))
     procs = []
+    pin = getattr(args, "pin", True) and hasattr(os, "sched_setaffinity")
     for i in range(n):
         spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r} {token}"
         cmd = [sys.executable, "-m", "sims.sweep", *args.argv, "--worker", spec, "--no-progress"]
         log = open(os.path.join(wdir, f"w{i}.log"), "w")
-        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+        env_i = dict(env)
+        env_i.pop("JAXSF_WORKER_CPUS", None)
+        if pin:  # applied by the worker at import, see the top of this module
+            env_i["JAXSF_WORKER_CPUS"] = ",".join(map(str, sorted(worker_cpus(i, n))))
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_i), log))
     bar = tqdm(total=len(keys), initial=count(), desc=f"sweep ({n} workers)", unit="run", disable=not progress)
     try:
         while any(p.poll() is None for p, _ in procs):
@@ -289,6 +304,29 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
         with open(os.path.join(wdir, f"w{i}.json")) as f:
             summaries.append(json.load(f))
     return summaries
+
+
+def worker_cpus(i: int, n: int, cpus=None):
+    """The cores worker ``i`` of ``n`` is pinned to: the cores this process
+    may use (``cpus``, default ``os.sched_getaffinity(0)``), sorted, split
+    into ``n`` contiguous groups whose sizes differ by at most one (more
+    workers than cores: worker i gets core i mod count).
+
+    Why pin: XLA:CPU hands work between the threads of its pools; a process
+    free to run on both cores of this 2-core CPU ran 100 closed-loop steps of
+    2 GT N = 50 runs in 1.92-2.31 s, the same process pinned to one core
+    (``taskset -c 0``) in 1.52-1.61 s (RBFN N = 10: 0.28-0.33 vs 0.27 s).
+    """
+    cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+    if not cpus:
+        raise ValueError("worker_cpus needs at least one core")
+    if not isinstance(n, int) or n < 1 or not isinstance(i, int) or not 0 <= i < n:
+        raise ValueError(f"worker index must be in [0, {n}) with n >= 1, got i={i!r}, n={n!r}")
+    if n >= len(cpus):
+        return {cpus[i % len(cpus)]}
+    q, r = divmod(len(cpus), n)
+    start = i * q + min(i, r)
+    return set(cpus[start:start + q + (1 if i < r else 0)])
 
 
 def _max_rss_mib() -> float:
@@ -352,6 +390,7 @@ def worker_main(args) -> int:
     atomic_write_json(os.path.join(out, "workers", f"w{i}.json"),
                       {"worker": i, "wall_s": wall, "computed": sum(t["computed"] for t in tasks),
                        "max_rss_mib": _max_rss_mib(),
+                       "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
                        "device_peak_bytes_in_use": report.device_memory().get("peak_bytes_in_use"),
                        "first_call_s": sum(t["first_call_s"] for t in tasks), "tasks": tasks})
     return 0

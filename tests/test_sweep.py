@@ -6,6 +6,8 @@ import os
 import jax
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 import jaxsf
 from jaxsf import simulation as sim
@@ -170,6 +172,10 @@ def test_cli_workers_equal_one_process_and_resume(tmp_path):
     _, one = run(tmp_path / "one", 1)
     assert "2 worker processes" in out2 and len(two["meta"]["workers"]) == 2
     assert all(w["max_rss_mib"] > 50 for w in two["meta"]["workers"])  # a JAX process holds > 50 MiB
+    if hasattr(os, "sched_setaffinity"):  # each worker ran pinned to its own cores
+        from sims.sweep import worker_cpus
+        assert [w["cpus"] for w in sorted(two["meta"]["workers"], key=lambda w: w["worker"])] == \
+            [sorted(worker_cpus(i, 2)) for i in range(2)]
     assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w0.pid", "w1.json", "w1.log",
                                                                   "w1.pid"]  # the claims folder is gone
     # every task (program) was run by exactly one worker, whichever claimed it first
@@ -272,3 +278,22 @@ def test_sweep_reads_the_timing_json_bench_mpc_writes(tmp_path):
     bad.write_text(json.dumps({"latency": "x"}))
     with pytest.raises(ValueError, match="latency"):
         load_timing(str(bad))
+
+
+@settings(max_examples=60, deadline=None)
+@given(ncpu=hst.integers(1, 64), n=hst.integers(1, 70), offset=hst.integers(0, 8))
+def test_worker_cpus_partition_the_cores(ncpu, n, offset):
+    """worker_cpus: with at most as many workers as cores, the groups are
+    disjoint, cover every core and differ in size by at most one; with more
+    workers each gets one core, round robin; bad indices are a ValueError."""
+    from sims.sweep import worker_cpus
+
+    cpus = set(range(offset, offset + ncpu))
+    groups = [worker_cpus(i, n, cpus) for i in range(n)]
+    if n <= ncpu:
+        assert set().union(*groups) == cpus and sum(len(g) for g in groups) == ncpu
+        assert max(map(len, groups)) - min(map(len, groups)) <= 1
+    else:
+        assert all(len(g) == 1 for g in groups) and set().union(*groups) == cpus
+    with pytest.raises(ValueError, match="worker index"):
+        worker_cpus(n, n, cpus)
