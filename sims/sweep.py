@@ -12,7 +12,7 @@ Execution defaults follow the backend.  CPU: one worker process per core,
 pinned to it (DIR/workers/w<i>.log, .json; :func:`worker_cpus`), one program per model and horizon bucket
 (``--strategy bucket``: N <= 5 and 6..20 share a padded program), runs one
 after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
-x86_64 CPU, 270 runs from an empty compilation cache: 374.4 s (15 programs,
+x86_64 CPU, 270 runs from an empty compilation cache: 384.4 s (15 programs,
 YNNPACK fusions off, see jaxsf/__init__.py), 226.2 s with a warm cache (unpinned
 workers: 390.4 s and 252.2 s); 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
