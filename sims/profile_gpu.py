@@ -111,9 +111,12 @@ def micro(batch: int = 270, N: int = 50):
     chol = jax.jit(jnp.linalg.cholesky)
     L = chol(H)
     trsm = jax.jit(lambda L, g: jax.scipy.linalg.solve_triangular(L, g, lower=True))
-    both = jax.jit(lambda H, g: jax.scipy.linalg.solve_triangular(
-        jnp.linalg.cholesky(H), jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(H), g, lower=True),
-        lower=True, trans="T"))
+    def chol_solve(H, g):  # the condensed step's factor-and-solve
+        L = jnp.linalg.cholesky(H)
+        y = jax.scipy.linalg.solve_triangular(L, g, lower=True)
+        return jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T")
+
+    both = jax.jit(chol_solve)
     lu = jax.jit(jnp.linalg.solve)
     print(f"micro cholesky B={batch} {n}x{n}: {_median_ms(chol, H):.3f} ms; one trsm {_median_ms(trsm, L, g):.3f} ms;"
           f" cholesky + 2 trsm {_median_ms(both, H, g):.3f} ms; LU solve {_median_ms(lu, H, g):.3f} ms", flush=True)

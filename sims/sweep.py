@@ -268,7 +268,7 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     token = f"{os.getpid()}_{time.time_ns()}"
     os.makedirs(os.path.join(wdir, f"claims_{token}"))
     procs = []
-    pin = getattr(args, "pin", True) and hasattr(os, "sched_setaffinity")
+    pin = args.pin and hasattr(os, "sched_setaffinity")
     for i in range(n):
         spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r} {token}"
         cmd = [sys.executable, "-m", "sims.sweep", *args.argv, "--worker", spec, "--no-progress"]
