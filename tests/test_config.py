@@ -139,20 +139,23 @@ def _xla_flags_after_import(**env):
     return eval(out.stdout.strip().splitlines()[-1])
 
 
-def test_import_switches_off_ynn_fusions_unless_told_otherwise():
-    """``import jaxsf`` adds --xla_cpu_experimental_ynn_fusion_type= (the CPU
-    speed setting of jaxsf/__init__.py) on a jaxlib known to have the flag,
-    keeps other flags, and leaves XLA_FLAGS alone when it already sets that
-    flag or JAXSF_KEEP_XLA_FLAGS is set."""
+def test_import_sets_cpu_flags_unless_told_otherwise():
+    """``import jaxsf`` adds --xla_cpu_experimental_ynn_fusion_type= and
+    --xla_cpu_use_fusion_emitters=false (the CPU speed settings of
+    jaxsf/__init__.py) on a jaxlib known to have them, keeps other flags,
+    leaves a flag alone that XLA_FLAGS already sets (adding the other), and
+    leaves XLA_FLAGS alone when JAXSF_KEEP_XLA_FLAGS is set."""
     from importlib import metadata
 
-    from jaxsf import _YNN_FLAG_JAXLIB
+    from jaxsf import _CPU_FLAGS_JAXLIB
 
-    known = tuple(int(v) for v in metadata.version("jaxlib").split(".")[:2]) in _YNN_FLAG_JAXLIB
-    flag = "--xla_cpu_experimental_ynn_fusion_type="
-    assert _xla_flags_after_import() == (flag if known else None)
+    known = tuple(int(v) for v in metadata.version("jaxlib").split(".")[:2]) in _CPU_FLAGS_JAXLIB
+    ynn, emit = "--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_fusion_emitters=false"
+    assert _xla_flags_after_import() == (f"{ynn} {emit}" if known else None)
     got = _xla_flags_after_import(XLA_FLAGS="--xla_cpu_enable_fast_math=false")
-    assert got == ("--xla_cpu_enable_fast_math=false " + flag if known else "--xla_cpu_enable_fast_math=false")
+    assert got == ("--xla_cpu_enable_fast_math=false" + (f" {ynn} {emit}" if known else ""))
     mine = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
-    assert _xla_flags_after_import(XLA_FLAGS=mine) == mine
+    assert _xla_flags_after_import(XLA_FLAGS=mine) == (f"{mine} {emit}" if known else mine)
+    mine2 = "--xla_cpu_use_fusion_emitters=true"
+    assert _xla_flags_after_import(XLA_FLAGS=mine2) == (f"{mine2} {ynn}" if known else mine2)
     assert _xla_flags_after_import(JAXSF_KEEP_XLA_FLAGS="1") is None
