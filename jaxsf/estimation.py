@@ -16,6 +16,10 @@ parameter for the quadratic (eq. 2) and only the weights ``a`` for the RBFN
   the t = 0 update, so the MPC can use ``state.params`` straight away;
 * ``estimator_step(kind, state, scan, cfg)`` at every later step.
 
+Kind ``"mixed"`` (:class:`jaxsf.models.MixedParams`, the kind as data)
+runs the run's own model's update by ``lax.switch`` and writes its result
+into that model's slot of the params.
+
 Both are jitted with ``kind`` and ``cfg`` static, vmap over states and scans
 (a batch of buffers), and never return NaN: invalid points (mask False or a
 non-finite coordinate) carry zero weight and are zeroed in the buffer, a scan
@@ -459,6 +463,10 @@ def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig
     and ``fixed_iter`` (static) makes the RBFN fit reverse-differentiable
     (see :func:`rbfn_fit`); both serve gradient-based tuning."""
     models.check_kind(kind)
+    if kind == models.MIXED:
+        if not isinstance(params, models.MixedParams):
+            raise ValueError("estimator_init('mixed', ...) needs params, a MixedParams (jaxsf.models.mixed_params)")
+        return _mixed(params, lambda k, p: estimator_init(k, scan, cfg, params=p, mu=mu, fixed_iter=fixed_iter))
     buffer = init_buffer(scan, cfg.buffer_len)
     zero, i0 = jnp.asarray(0.0), jnp.int32(0)
     if kind == "ground_truth":
@@ -482,6 +490,9 @@ def estimator_step(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorC
     shapes in and out, so it composes with lax.scan and vmap.  ``mu`` and
     ``fixed_iter``: as for :func:`estimator_init`."""
     models.check_kind(kind)
+    if kind == models.MIXED:
+        return _mixed(state.params, lambda k, p: estimator_step(k, state._replace(params=p), scan, cfg, mu=mu,
+                                                                fixed_iter=fixed_iter))
     n_gated = jnp.int32(0)
     if cfg.outlier_gate and kind != "ground_truth":
         scan, n_gated = gate_scan(kind, state, scan, cfg)
@@ -490,6 +501,16 @@ def estimator_step(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorC
     if kind == "ground_truth":
         return state._replace(buffer=buffer, status=jnp.int32(STATUS_GROUND_TRUTH), iterations=jnp.int32(0))
     return _update(kind, state, scan, cfg, buffer, mu, fixed_iter)
+
+
+def _mixed(params: models.MixedParams, update) -> EstimatorState:
+    """``update(kind, params_of_kind) -> EstimatorState`` for the run's own
+    kind (lax.switch), its params written back into that kind's slot."""
+    def fn(k, p):
+        st = update(k, p)
+        return st._replace(params=params._replace(**{k: st.params}),
+                           cost=jnp.asarray(st.cost, jnp.float64))
+    return models.switch_kind(params, fn)
 
 
 GATE_MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian residuals

@@ -12,6 +12,14 @@ All coordinates are surface-frame coordinates [m].  ``height``,
 ``gradient`` and ``normal`` have the same signature for every kind, so the
 MPC and the sweep switch model by a static choice while a batch (vmap over
 the parameter pytree) mixes surfaces.
+
+* ``"mixed"``: :class:`MixedParams`, the kind is *data* (an index into
+  :data:`KINDS`) and the parameters hold one slot per kind.  Every function
+  dispatches with ``lax.switch``: with an unbatched index only the run's own
+  kind executes, so one compiled program (one solver, one estimator) serves
+  runs of all three models (the CPU sweep compiles a third of the programs);
+  under ``vmap`` over a batched index every branch runs and the results are
+  selected.
 """
 from __future__ import annotations
 
@@ -51,19 +59,65 @@ _HEIGHT = {"quadratic": quadratic_height, "rbfn": rbfn_height, "ground_truth": b
 _PARAMS = {"quadratic": QuadraticParams, "rbfn": RBFNParams, "ground_truth": BSpline}
 
 
+# The concrete kinds, in the order of MixedParams.kind.
+KINDS = ("quadratic", "rbfn", "ground_truth")
+MIXED = "mixed"
+
+
+class MixedParams(NamedTuple):
+    """Parameters of a run whose model kind is data (kind ``"mixed"``).
+
+    kind: () int32, index of the run's model in :data:`KINDS`; the other
+    fields hold one parameter pytree per kind, of which only the run's own
+    is used (the others keep their placeholder values, see
+    :func:`mixed_params`).
+    """
+
+    kind: jnp.ndarray
+    quadratic: QuadraticParams
+    rbfn: RBFNParams
+    ground_truth: BSpline
+
+
+def kind_index(kind: str) -> int:
+    """Index of a concrete kind in :data:`KINDS` (ValueError otherwise)."""
+    if kind not in KINDS:
+        raise ValueError(f"model kind must be one of {KINDS}, got {kind!r}")
+    return KINDS.index(kind)
+
+
+def mixed_params(index, spline: BSpline, n_rbf: int) -> MixedParams:
+    """Placeholder MixedParams of a run of model ``KINDS[index]`` (index may
+    be traced): zero quadratic coefficients, ``n_rbf`` zero-weight Gaussians
+    (eps = 1, centres at 0), and the true surface ``spline`` (used by the
+    ground-truth kind, ignored by the others)."""
+    return MixedParams(jnp.asarray(index, jnp.int32), QuadraticParams(jnp.zeros(6)),
+                       RBFNParams(jnp.zeros(n_rbf), jnp.ones(n_rbf), jnp.zeros((n_rbf, 2))), spline)
+
+
+def switch_kind(params: MixedParams, fn):
+    """``fn(kind, params_of_kind)`` for the run's own kind, by ``lax.switch``
+    over :data:`KINDS` (every branch must return the same structure)."""
+    return jax.lax.switch(params.kind, [lambda k=k: fn(k, getattr(params, k)) for k in KINDS])
+
+
 def check_kind(kind: str) -> str:
-    if kind not in _HEIGHT:
-        raise ValueError(f"model kind must be one of {tuple(_HEIGHT)}, got {kind!r}")
+    if kind not in _HEIGHT and kind != MIXED:
+        raise ValueError(f"model kind must be one of {tuple(_HEIGHT) + (MIXED,)}, got {kind!r}")
     return kind
 
 
 def height(kind: str, params, x, y):
     """s(x, y) [m] for a static model ``kind`` and its parameter pytree."""
-    return _HEIGHT[check_kind(kind)](params, x, y)
+    if check_kind(kind) == MIXED:
+        return switch_kind(params, lambda k, p: _HEIGHT[k](p, x, y))
+    return _HEIGHT[kind](params, x, y)
 
 
 def gradient(kind: str, params, x, y):
     """(ds/dx, ds/dy), (2,)."""
+    if check_kind(kind) == MIXED:
+        return switch_kind(params, lambda k, p: gradient(k, p, x, y))
     return jnp.stack(jax.grad(lambda xx, yy: height(kind, params, xx, yy), argnums=(0, 1))(x, y))
 
 
@@ -75,6 +129,8 @@ def height_jet(kind: str, params, x, y):
     (x_0 = x, x_1 = y).  The task Hessian needs T because the normal
     (eq. 14) contains the gradient.
     """
+    if check_kind(kind) == MIXED:
+        return switch_kind(params, lambda k, p: height_jet(k, p, x, y))
     f = lambda xy: height(kind, params, xy[0], xy[1])  # noqa: E731
 
     def grad_aux(xy):

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import estimation, implicit, plants, sensor, solver, tasks
+from jaxsf import estimation, implicit, models, plants, sensor, solver, tasks
 from jaxsf.config import ExperimentConfig
 from jaxsf.ocp import OCPStatic, make_data
 from jaxsf.surfaces import BSpline, SurfaceFrame
@@ -30,7 +30,9 @@ from jaxsf.surfaces import BSpline, SurfaceFrame
 class LoopStatic(NamedTuple):
     """Static structure of a closed loop (hashable)."""
 
-    kind: str  # surface model used by the MPC: "quadratic" | "rbfn" | "ground_truth"
+    # surface model used by the MPC: "quadratic" | "rbfn" | "ground_truth", or
+    # "mixed": the model is RunParams.model (one program serves all three)
+    kind: str
     horizon: int  # padded MPC horizon N (the active one is RunParams.horizon <= N)
     cfg: ExperimentConfig
     plant: str = "double_integrator"
@@ -64,7 +66,8 @@ class RunParams(NamedTuple):
     faults: sensor faults (jaxsf.faults.FaultParams; None: no faults, and
     the loop is the fault-free program); est_mu: optional () estimator
     regularisation mu replacing cfg.estimator's mu_quad / mu_rbf (traced,
-    so it can be tuned).
+    so it can be tuned); model: () int32 index of the run's surface model in
+    :data:`jaxsf.models.KINDS`, for LoopStatic.kind "mixed" (None otherwise).
     """
 
     spline: BSpline
@@ -76,6 +79,7 @@ class RunParams(NamedTuple):
     sensor: object = None
     faults: object = None
     est_mu: object = None
+    model: object = None
 
 
 class LoopState(NamedTuple):
@@ -136,7 +140,12 @@ def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     x0, ik_res = tasks.start_state(run.spline, run.frame, cfg)
     key, sk = jax.random.split(run.key)
     sc, _ = _faulty_scan(static, run, x0, sk, jnp.asarray(0))
-    gt = run.spline if static.kind == "ground_truth" else None
+    if static.kind == models.MIXED:
+        if run.model is None:
+            raise ValueError("a 'mixed' loop needs RunParams.model (make_run(..., model=...))")
+        gt = models.mixed_params(run.model, run.spline, cfg.estimator.n_rbf)
+    else:
+        gt = run.spline if static.kind == "ground_truth" else None
     est = estimation.estimator_init(static.kind, sc, cfg.estimator, params=gt, mu=run.est_mu,
                                     fixed_iter=static.differentiable)
     return LoopState(x0, est, solver.cold_solution(static.horizon), key, jnp.asarray(0), ik_res,
@@ -195,11 +204,14 @@ def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):
 
 
 def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizon: int, seed: int = 0,
-             task: tasks.TaskParams | None = None, plant=None, sensor=None, faults=None) -> RunParams:
+             task: tasks.TaskParams | None = None, plant=None, sensor=None, faults=None,
+             model: str | None = None) -> RunParams:
     """RunParams for one run with the configuration's task parameters
-    (``faults``: a jaxsf.faults.FaultParams, or None for none)."""
+    (``faults``: a jaxsf.faults.FaultParams, or None for none; ``model``:
+    the run's surface model for a "mixed" loop, None otherwise)."""
     return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,
-                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor, faults)
+                     jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor, faults,
+                     model=None if model is None else jnp.asarray(models.kind_index(model), jnp.int32))
 
 
 class RunSummary(NamedTuple):

@@ -46,7 +46,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsf import models as models_mod
 from jaxsf import simulation as sim
+from jaxsf import solver
 from jaxsf.config import ExperimentConfig, SweepConfig
 from jaxsf.surfaces import make_bspline, surface_frame
 
@@ -121,17 +123,20 @@ def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
 
 
 def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant: str = "double_integrator",
-         exclude: Sequence[RunKey] = (), sensor: str = "exact") -> List[Group]:
+         exclude: Sequence[RunKey] = (), sensor: str = "exact", mixed: bool = False) -> List[Group]:
     """Split the sweep into batches ("pad": one per model; "group": one per
     model and horizon; "bucket": one per model and horizon bucket, see
     :func:`horizon_buckets`), each padded to the largest horizon among its
-    unfinished runs.  ``sensor``: "exact" or a name from :func:`sensor_name`."""
+    unfinished runs.  ``sensor``: "exact" or a name from :func:`sensor_name`.
+    ``mixed``: the models share their batches (one per horizon set, with
+    LoopStatic.kind "mixed", each run's model as data, see
+    :mod:`jaxsf.models`): a third of the programs to compile."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     skip = set(exclude)
     groups = []
-    for model in sweep.models:
-        keys = [RunKey(s, model, n) for n in sweep.horizons for s in sweep.seeds]
+    for models in ([sweep.models] if mixed else [(m,) for m in sweep.models]):
+        keys = [RunKey(s, model, n) for model in models for n in sweep.horizons for s in sweep.seeds]
         keys = [k for k in keys if k not in skip]
         if not keys:
             continue
@@ -141,9 +146,12 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant
             if ks:
                 buckets[max(k.horizon for k in ks)] = ks
         for n_pad, ks in sorted(buckets.items()):
-            est = dataclasses.replace(cfg.estimator, model=model)
-            groups.append(Group(sim.LoopStatic(model, n_pad, cfg.replace(estimator=est), plant, sensor),
-                                tuple(ks)))
+            if mixed:
+                static = sim.LoopStatic(models_mod.MIXED, n_pad, cfg, plant, sensor)
+            else:
+                est = dataclasses.replace(cfg.estimator, model=models[0])
+                static = sim.LoopStatic(models[0], n_pad, cfg.replace(estimator=est), plant, sensor)
+            groups.append(Group(static, tuple(ks)))
     return groups
 
 
@@ -161,8 +169,10 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
     ray = group.static.sensor != "exact"
     if ray and seeds is None:
         raise ValueError("build_runs needs the scene's seeds for an mjx_ray sensor")
+    mixed = group.static.kind == models_mod.MIXED
     runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
-                         sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None)
+                         sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None,
+                         model=k.model if mixed else None)
             for k in group.keys]
     mult = n_pad_to or _n_devices()
     while len(runs) % mult:
@@ -206,15 +216,40 @@ def default_lanes() -> int:
 
 
 @functools.lru_cache(maxsize=16)
+def _init_one(static: sim.LoopStatic):
+    """jitted unbatched loop_init of one run, for a static whose horizon is 1
+    (loop_init depends on the horizon only through the cold MPC start)."""
+    return jax.jit(lambda r: sim.loop_init(static, r))
+
+
 def make_init(groups: Tuple[Group, ...], lanes: int = 0):
-    """jitted (runs per group) -> (LoopState per group), all groups in one call."""
+    """(runs per group) -> (LoopState per group), all groups in one call.
+
+    ``lanes`` = 0: one jitted, vmapped program per call (an accelerator).
+    ``lanes`` >= 1: run by run, by one unbatched jitted program per model
+    kind, configuration and plant that serves every horizon and batch size
+    (a CPU: the sweep's 5 horizon buckets compile one start program, not 5;
+    a start is a few ms, the per-run calls cost nothing worth a compile).
+    """
     statics = tuple(g.static for g in groups)
+    if not lanes:
+        def init(runs):
+            return tuple(_sharded(batched(lambda r, st=st: sim.loop_init(st, r), 0))(rs)
+                         for st, rs in zip(statics, runs))
 
-    def init(runs):
-        return tuple(_sharded(batched(lambda r, st=st: sim.loop_init(st, r), lanes))(rs)
-                     for st, rs in zip(statics, runs))
+        return jax.jit(init)
 
-    return jax.jit(init)
+    def init_mapped(runs):
+        out = []
+        for st, rs in zip(statics, runs):
+            f = _init_one(st._replace(horizon=1))
+            n = jax.tree.leaves(rs)[0].shape[0]
+            ss = [f(jax.tree.map(lambda a, i=i: a[i], rs)) for i in range(n)]
+            ss = [s._replace(sol=solver.cold_solution(st.horizon)) for s in ss]
+            out.append(jax.tree.map(lambda *a: jnp.stack(a), *ss))
+        return tuple(out)
+
+    return init_mapped
 
 
 @functools.lru_cache(maxsize=16)
@@ -442,22 +477,24 @@ def all_keys(sweep: SweepConfig) -> List[RunKey]:
     return [RunKey(s, m, n) for m in sweep.models for n in sweep.horizons for s in sweep.seeds]
 
 
-def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600) -> List[SweepConfig]:
+def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600, mixed: bool = False) -> List[SweepConfig]:
     """The sweep's tasks, longest first.
 
-    A task is a SweepConfig with all seeds of one model and the horizons of
-    one of its programs (:func:`horizon_buckets`): one program to compile
-    and its runs.  Worker processes take them in this order, each the next
-    one not yet taken (``sims.sweep``), so the order only has to put long
-    tasks first.  Estimated cost: 20 s compilation plus, per run,
-    n_steps x (0.3 + 0.25 N) ms x 1.0 (quadratic) or 1.2 (ground truth,
-    RBFN), + 0.5 ms per step for the RBFN's estimator, with N the run's own
-    (active) horizon: a padded run costs about what its active horizon does,
-    since the solver iterations follow the active problem.  These are the
-    CPU's per-step times in relative terms, roughly (within 0.5-0.76x of the
-    worker logs of docs/results/cpu_sweep_v5).  Deterministic.
+    A task is a SweepConfig with all seeds of one model (``mixed``: of all
+    models) and the horizons of one of its programs (:func:`horizon_buckets`):
+    one program to compile and its runs.  Worker processes take them in this
+    order, each the next one not yet taken (``sims.sweep``), so the order
+    only has to put long tasks first.  Estimated cost: 20 s compilation plus,
+    per run, n_steps x (0.3 + 0.25 N) ms x 1.0 (quadratic) or 1.2 (ground
+    truth, RBFN), + 0.5 ms per step for the RBFN's estimator, with N the
+    run's own (active) horizon: a padded run costs about what its active
+    horizon does, since the solver iterations follow the active problem.
+    These are the CPU's per-step times in relative terms, roughly (within
+    0.5-0.76x of the worker logs of docs/results/cpu_sweep_v5).
+    Deterministic.
     """
-    tasks = [SweepConfig(seeds=sweep.seeds, models=(m,), horizons=hs) for m in sweep.models
+    groups = [sweep.models] if mixed else [(m,) for m in sweep.models]
+    tasks = [SweepConfig(seeds=sweep.seeds, models=ms, horizons=hs) for ms in groups
              for hs in horizon_buckets(sweep.horizons, strategy)]
 
     def per_step_ms(model, n):
@@ -465,20 +502,32 @@ def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600) -> List[S
         return {"quadratic": base, "ground_truth": 1.2 * base}.get(model, 1.2 * base + 0.5)
 
     def cost(t):
-        return 20.0 + len(t.seeds) * n_steps * 1e-3 * sum(per_step_ms(t.models[0], n) for n in t.horizons)
+        return 20.0 + len(t.seeds) * n_steps * 1e-3 * sum(per_step_ms(m, n) for m in t.models for n in t.horizons)
 
     return sorted(tasks, key=cost, reverse=True)
 
 
 def task_name(task: SweepConfig) -> str:
-    """File-name id of a :func:`sweep_tasks` task, e.g. ``rbfn_N10-15-20``."""
-    return f"{task.models[0]}_N{'-'.join(str(h) for h in task.horizons)}"
+    """File-name id of a :func:`sweep_tasks` task, e.g. ``rbfn_N10-15-20``
+    (``mixed_N10-15-20`` for a task of several models)."""
+    model = task.models[0] if len(task.models) == 1 else models_mod.MIXED
+    return f"{model}_N{'-'.join(str(h) for h in task.horizons)}"
+
+
+def default_mixed(n_models: int = 3) -> bool:
+    """Whether the sweep mixes its ``n_models`` models in one program per
+    horizon set: on a CPU yes when there are several (a third of the
+    compilations for three; with an unbatched model index only each run's
+    own model executes), on accelerators no (the vmapped index would run
+    every model's estimator and surface for every run)."""
+    return jax.default_backend() == "cpu" and n_models > 1
 
 
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
               save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact",
-              lanes: int | None = None, checkpoint: str = "checkpoint.npz") -> SweepResult:
+              lanes: int | None = None, checkpoint: str = "checkpoint.npz",
+              mixed: bool | None = None) -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -491,7 +540,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     ``lanes``: runs vmapped side by side per device (see :func:`batched`);
     None: :func:`default_lanes` (1 on a CPU, all on an accelerator).
     ``checkpoint``: the checkpoint's file name under ``out_dir`` (worker
-    processes sharing an ``out_dir`` each use their own).
+    processes sharing an ``out_dir`` each use their own).  ``mixed``: one
+    program for all models per horizon set (see :func:`plan`); None:
+    :func:`default_mixed`.  Results do not depend on it beyond round-off.
     """
     import time
 
@@ -501,6 +552,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     if not isinstance(chunk_steps, int) or chunk_steps < 1:
         raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
     lanes = default_lanes() if lanes is None else lanes
+    mixed = default_mixed(len(sweep.models)) if mixed is None else mixed
+    if not isinstance(mixed, bool):
+        raise ValueError(f"mixed must be True, False or None, got {mixed!r}")
     if not isinstance(lanes, int) or isinstance(lanes, bool) or lanes < 0:
         raise ValueError(f"lanes must be an integer >= 0 (0: vmap all runs), got {lanes!r}")
     chunk = min(chunk_steps, n_steps)
@@ -514,8 +568,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         rec = store.load(k)
         if rec is not None:
             done[k] = rec
-    groups = plan(sweep, cfg, strategy, plant, exclude=list(done), sensor=sensor_name(sensor, sweep, cfg)) \
-        if len(done) < len(keys) else []
+    groups = plan(sweep, cfg, strategy, plant, exclude=list(done), sensor=sensor_name(sensor, sweep, cfg),
+                  mixed=mixed) if len(done) < len(keys) else []
     t0 = time.perf_counter()
     compile_s = 0.0
     computed = 0
@@ -523,7 +577,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
         ck_path = os.path.join(out_dir, checkpoint)
         ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk)
-                                   + f"lanes{lanes}")
+                                   + f"lanes{lanes}mixed{mixed}")
         t_c = time.perf_counter()
         states, adv_fn, logs_shape = _programs(tuple(groups), runs, chunk, lanes)
         logs = None

@@ -61,6 +61,9 @@ def _parse(argv):
                    help="pad: one batch per model, horizons padded; group: one per model and horizon; "
                         "bucket: horizons <= 5 and 6..20 share a padded batch, longer ones alone; "
                         "auto (default): bucket on a CPU, pad on a GPU")
+    p.add_argument("--mixed", default="auto", choices=("auto", "on", "off"),
+                   help="on: one program for all models per horizon set (the model is data); off: one per model; "
+                        "auto (default): on on a CPU with several models, off on a GPU")
     p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
     p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
                    help="plant (default: the paper's double integrator)")
@@ -148,12 +151,13 @@ def timing_from_bench(bench: dict) -> dict:
     return {"mpc": mpc, "machine": machine}
 
 
-def _execution(args):
-    """(strategy, lanes) of the CLI options, "auto"/None resolved for the backend."""
-    from jaxsf.sweep import default_lanes, default_strategy
+def _execution(args, sweep):
+    """(strategy, lanes, mixed) of the CLI options, "auto"/None resolved for the backend."""
+    from jaxsf.sweep import default_lanes, default_mixed, default_strategy
 
     return (default_strategy() if args.strategy == "auto" else args.strategy,
-            default_lanes() if args.lanes is None else args.lanes)
+            default_lanes() if args.lanes is None else args.lanes,
+            default_mixed(len(sweep.models)) if args.mixed == "auto" else args.mixed == "on")
 
 
 def one_sweep(args, cfg, sweep, out):
@@ -168,8 +172,8 @@ def one_sweep(args, cfg, sweep, out):
           f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
           f"amplitude {cfg.surface.amplitude} m, devices {jax.devices()}", flush=True)
     sensor = _plant_name(args.sensor)
-    strategy, lanes = _execution(args)
-    tasks = sweep_tasks(sweep, strategy)
+    strategy, lanes, mixed = _execution(args, sweep)
+    tasks = sweep_tasks(sweep, strategy, mixed=mixed)
     default_workers = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
     n_workers = min(len(tasks), args.workers or default_workers)
     workers = []
@@ -178,7 +182,7 @@ def one_sweep(args, cfg, sweep, out):
         workers = run_workers(args, out, cfg, sweep, n_workers, not args.no_progress, plant, sensor)
     t_w = time.perf_counter() - t_w
     res = run_sweep(sweep, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant,
-                    progress=not args.no_progress, sensor=sensor, lanes=lanes)
+                    progress=not args.no_progress, sensor=sensor, lanes=lanes, mixed=mixed)
     for p in res.problems:
         print("note:", p)
     records = res.records
@@ -188,7 +192,7 @@ def one_sweep(args, cfg, sweep, out):
     first_call = res.compile_s if not workers else max(w["first_call_s"] for w in workers)
     meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
-            "strategy": strategy, "plant": plant, "amplitude": cfg.surface.amplitude,
+            "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
             "kkt_solver": cfg.mpc.kkt_solver,
             "lanes": lanes, "host_max_rss_mib": max([_max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
@@ -368,23 +372,23 @@ def worker_main(args) -> int:
     with open(os.path.join(out, "workers", f"w{i}.pid"), "w") as f:
         f.write(str(os.getpid()))
     cfg, sweep = configs(args, amplitude=float(amp))
-    strategy, lanes = _execution(args)
+    strategy, lanes, mixed = _execution(args, sweep)
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     t0 = time.perf_counter()
     tasks = []
-    for task in sweep_tasks(sweep, strategy, cfg.sim.n_steps):  # longest first
+    for task in sweep_tasks(sweep, strategy, cfg.sim.n_steps, mixed=mixed):  # longest first
         name = task_name(task)
         try:  # claim the task: exactly one worker creates its file
             os.close(os.open(os.path.join(claims, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
             continue
         res = run_sweep(task, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant, progress=False,
-                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_{name}.npz")
+                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_{name}.npz", mixed=mixed)
         for p in res.problems:
             print("note:", p)
         tasks.append({"models": list(task.models), "horizons": list(task.horizons), "computed": res.computed,
                       "wall_s": res.wall_s, "first_call_s": res.compile_s})
-        print(f"worker {i}: {task.models[0]} N={list(task.horizons)}: {res.computed} runs in {res.wall_s:.1f} s "
+        print(f"worker {i}: {'+'.join(task.models)} N={list(task.horizons)}: {res.computed} runs in {res.wall_s:.1f} s "
               f"(first call {res.compile_s:.1f} s)", flush=True)
     wall = time.perf_counter() - t0
     atomic_write_json(os.path.join(out, "workers", f"w{i}.json"),

@@ -309,3 +309,49 @@ def test_no_restart_config_also_bounded(samples):
     b = _take(bufs, 5)
     fit = E.rbfn_fit(E.rbfn_reseed(_take(prev, 5), b, Scan(b.points[-5:], b.valid[-5:], None), cfg), b, cfg)
     assert _bounds_hold(fit.params, b, cfg) and int(fit.iterations) <= cfg.max_iter
+
+
+# ---------------------------------------------------------------- mixed kind (the model as data)
+
+
+@pytest.mark.parametrize("kind", models.KINDS)
+def test_mixed_estimator_equals_its_kind(path, kind):
+    """Kind "mixed" runs the run's own model's update (lax.switch) and writes
+    it into that model's slot: init + 3 steps equal the plain kind's to
+    rtol 1e-9 / atol 1e-14, the bound of test_vmap_equals_loop (another
+    compiled program of the same updates; measured: the RBFN's weights 2e-12
+    relative, 4e-15 absolute, after 3 LM fits), the other
+    slots keep their placeholders, unbatched and under vmap (a batched index:
+    every branch runs, the results are selected)."""
+    ps, _ = path
+    spline = surfaces.make_bspline(0)
+    scans = [jax.tree.map(lambda v, k=k: v[0, k], ps.scans) for k in range(4)]
+    gt = spline if kind == "ground_truth" else None
+    ref = E.estimator_init(kind, scans[0], EC, gt)
+    mp = models.mixed_params(models.kind_index(kind), spline, EC.n_rbf)
+    mix = E.estimator_init("mixed", scans[0], EC, mp)
+    for sc in scans[1:]:
+        ref = E.estimator_step(kind, ref, sc, EC)
+        mix = E.estimator_step("mixed", mix, sc, EC)
+    stack = lambda *t: jax.tree.map(lambda *a: jnp.stack(a), *t)  # noqa: E731
+    other = models.mixed_params((models.kind_index(kind) + 1) % 3, spline, EC.n_rbf)
+    vm = jax.vmap(lambda p, *scs: _run_mixed(p, scs))(stack(mp, other), *[stack(s, s) for s in scans])
+    for got in (mix, _take(vm, 0)):
+        assert int(got.status) == int(ref.status) and int(got.iterations) == int(ref.iterations)
+        for u, v in zip(jax.tree.leaves(ref.params), jax.tree.leaves(getattr(got.params, kind))):
+            np.testing.assert_allclose(np.asarray(v), np.asarray(u), rtol=1e-9, atol=1e-14)
+        for u, v in zip(jax.tree.leaves(ref.buffer), jax.tree.leaves(got.buffer)):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+        for k in models.KINDS:
+            if k != kind:
+                for u, v in zip(jax.tree.leaves(getattr(mp, k)), jax.tree.leaves(getattr(got.params, k))):
+                    np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    with pytest.raises(ValueError, match="MixedParams"):
+        E.estimator_init("mixed", scans[0], EC, spline)
+
+
+def _run_mixed(p, scans):
+    s = E.estimator_init("mixed", scans[0], EC, p)
+    for sc in scans[1:]:
+        s = E.estimator_step("mixed", s, sc, EC)
+    return s

@@ -147,3 +147,33 @@ def test_surface_properties(seed, x, y):
     np.testing.assert_allclose(gradient(sp, x, y), g_fd, rtol=0, atol=1e-8)
     n = np.asarray(models.normal("ground_truth", sp, x, y))
     assert abs(np.linalg.norm(n) - 1) < 1e-14 and n[2] < 0
+
+
+@pytest.mark.parametrize("kind", models.KINDS)
+def test_mixed_model_equals_its_kind(kind):
+    """models.height / gradient / height_jet / normal of kind "mixed" equal
+    those of the run's own kind to 1e-14 of each array's magnitude (rounding:
+    the branch is compiled inside a conditional, the reference runs op by op;
+    measured up to 6e-16), unbatched and under vmap over a batched kind index (where every
+    branch runs and the results are selected)."""
+    sp = S.make_bspline(2)
+    rng = np.random.default_rng(1)
+    p = {"quadratic": models.QuadraticParams(jnp.asarray(rng.normal(size=6) * 0.1)),
+         "rbfn": models.RBFNParams(jnp.asarray(rng.normal(size=5) * 0.01), jnp.asarray(rng.uniform(5, 20, 5)),
+                                   jnp.asarray(rng.uniform(-0.8, 0.8, (5, 2)))),
+         "ground_truth": sp}
+    mp = models.MixedParams(jnp.int32(models.kind_index(kind)), p["quadratic"], p["rbfn"], sp)
+    x, y = jnp.asarray(0.71), jnp.asarray(-0.73)
+    for fn in (models.height, models.gradient, models.height_jet, models.normal):
+        ref = fn(kind, p[kind], x, y)
+        got = fn("mixed", mp, x, y)
+        batch = jax.tree.map(lambda *a: jnp.stack(a), mp, mp._replace(kind=jnp.int32(2 - mp.kind)))
+        vm = jax.vmap(lambda q: fn("mixed", q, x, y))(batch)
+        for u, v, w in zip(jax.tree.leaves(ref), jax.tree.leaves(got), jax.tree.leaves(vm)):
+            tol = 1e-14 * max(1.0, float(np.max(np.abs(np.asarray(u)))))
+            np.testing.assert_allclose(np.asarray(v), np.asarray(u), rtol=0, atol=tol)
+            np.testing.assert_allclose(np.asarray(w)[0], np.asarray(u), rtol=0, atol=tol)
+    with pytest.raises(ValueError, match="model kind"):
+        models.kind_index("mixed")
+    with pytest.raises(ValueError, match="model kind"):
+        models.height("cubic", p["quadratic"], x, y)

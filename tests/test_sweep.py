@@ -88,13 +88,52 @@ def test_batched_sweep_equals_single_runs(model):
 
 @pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
 def test_mapped_sweep_equals_single_runs(model):
-    """lanes=1 (the CPU default: lax.map, run by run), 50-step closed loops,
-    2 surfaces, 2 horizons: the one-call batch equals each run computed alone
-    (by the sweep, and by the plain jitted closed loop) to 1e-9, for every
-    model; limits hold at every step."""
+    """lanes=1 (lax.map, run by run), 50-step closed loops, 2 surfaces, 2
+    horizons: the one-call batch equals each run computed alone by the sweep
+    (a batch of one) to 1e-9 (measured: bitwise), and the plain jitted
+    closed loop, another XLA program (start state and loop in one jit), to
+    1e-9 over 50 steps for the quadratic and the ground truth and over the
+    first 15 for the RBFN (measured: bitwise to step 20; then the LM fit
+    amplifies the rounding difference ~10x per step, 7e-5 in x by step 50
+    for seed 3, N = 5; equal by chance under XLA:CPU's MLIR emitters, see
+    jaxsf/__init__.py); limits hold at every step."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3, 4), models=(model,), horizons=(2, 5))
     (group,) = sw.plan(sweep, cfg, "pad")
+    runs = sw.build_runs(group, cfg, n_pad_to=1)
+    _, (logs,) = sw.make_advance((group,), 50, 1)((runs,), sw.make_init((group,), 1)((runs,)))
+    single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
+    frame = surface_frame(cfg.surface)
+    steps = 15 if model == "rbfn" else 50
+    for i, key in enumerate(group.keys):
+        one = sw.Group(group.static, (key,))
+        r1 = sw.build_runs(one, cfg, n_pad_to=1)
+        _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
+        log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
+        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.x[i])[:steps], np.asarray(log2.x)[:steps], rtol=0, atol=1e-9)
+    u, qd = np.asarray(logs.u), np.asarray(logs.x)[..., 6:]
+    assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
+    assert np.max(np.abs(qd)) <= cfg.robot.qd_max
+    assert np.all(np.asarray(logs.mpc_status) == 0)
+
+
+def test_mixed_sweep_equals_single_runs():
+    """The CPU default program: all three models in one "mixed" batch (the
+    model as data, lax.switch), lanes=1, 50-step closed loops, 1 surface, 2
+    horizons.  Every run equals the same run computed alone (by the sweep,
+    and by the plain jitted mixed closed loop) to 1e-9; limits hold.  Against
+    the per-model programs: ground truth and quadratic equal to 1e-9 over
+    the 50 steps (measured 1.4e-13 and 0), the RBFN over its first 15 steps
+    to 1e-12 (measured: bitwise equal to step 18; from there the LM fit
+    amplifies the rounding difference of its code compiled inside a
+    conditional ~10x per step, 6.5e-4 in x by step 50, as between any two
+    programs of the RBFN loop, see test_batched_sweep_equals_unbatched_program)."""
+    cfg = _cfg(0.5)
+    sweep = jaxsf.SweepConfig(seeds=(3,), models=("quadratic", "rbfn", "ground_truth"), horizons=(2, 5))
+    (group,) = sw.plan(sweep, cfg, "pad", mixed=True)
+    assert group.static.kind == "mixed" and len(group.keys) == 6
     runs = sw.build_runs(group, cfg, n_pad_to=1)
     _, (logs,) = sw.make_advance((group,), 50, 1)((runs,), sw.make_init((group,), 1)((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
@@ -103,14 +142,47 @@ def test_mapped_sweep_equals_single_runs(model):
         one = sw.Group(group.static, (key,))
         r1 = sw.build_runs(one, cfg, n_pad_to=1)
         _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
-        log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
+        spline = make_bspline(key.seed, cfg.surface)
+        log2 = single(sim.make_run(spline, frame, cfg, key.horizon, seed=key.seed, model=key.model))
         for ref in (np.asarray(log1.x[0]), np.asarray(log2.x)):
             np.testing.assert_allclose(np.asarray(logs.x[i]), ref, rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
+        own = sim.LoopStatic(key.model, group.static.horizon, cfg)
+        log3 = jax.jit(lambda r: sim.closed_loop(own, r, 50)[1])(
+            sim.make_run(spline, frame, cfg, key.horizon, seed=key.seed))
+        steps, tol = (15, 1e-12) if key.model == "rbfn" else (50, 1e-9)
+        np.testing.assert_allclose(np.asarray(logs.x[i])[:steps], np.asarray(log3.x)[:steps], rtol=0, atol=tol)
     u, qd = np.asarray(logs.u), np.asarray(logs.x)[..., 6:]
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
     assert np.max(np.abs(qd)) <= cfg.robot.qd_max
     assert np.all(np.asarray(logs.mpc_status) == 0)
+    # the three models give three different closed loops (the index really switches)
+    by_model = {k.model: np.asarray(logs.u[i]) for i, k in enumerate(group.keys) if k.horizon == 5}
+    assert min(np.max(np.abs(by_model[a] - by_model[b])) for a, b in
+               (("quadratic", "rbfn"), ("rbfn", "ground_truth"), ("quadratic", "ground_truth"))) > 1e-6
+
+
+def test_plan_and_tasks_mixed():
+    """mixed=True: one group (and one worker task) per horizon bucket holding
+    every model's runs; a mixed loop without a model index is refused."""
+    cfg = jaxsf.default_config()
+    sweep = jaxsf.default_sweep()
+    groups = sw.plan(sweep, cfg, "bucket", mixed=True)
+    assert [(g.static.kind, g.static.horizon, len(g.keys)) for g in groups] == [
+        ("mixed", 5, 90), ("mixed", 20, 90), ("mixed", 30, 30), ("mixed", 40, 30), ("mixed", 50, 30)]
+    assert sorted(k for g in groups for k in g.keys) == sorted(sw.all_keys(sweep))
+    tasks = sw.sweep_tasks(sweep, "bucket", mixed=True)
+    assert sorted(sw.task_name(t) for t in tasks) == ["mixed_N1-2-5", "mixed_N10-15-20", "mixed_N30", "mixed_N40",
+                                                        "mixed_N50"]
+    assert all(t.models == sweep.models for t in tasks)
+    runs = sw.build_runs(groups[2], cfg, n_pad_to=1)
+    assert np.asarray(runs.model).tolist() == [jaxsf.models.kind_index(k.model) for k in groups[2].keys]
+    bad = sim.make_run(make_bspline(0, cfg.surface), surface_frame(cfg.surface), cfg, 5)
+    with pytest.raises(ValueError, match="RunParams.model"):
+        sim.loop_init(groups[0].static, bad)
+    with pytest.raises(ValueError, match="mixed"):
+        sw.run_sweep(jaxsf.SweepConfig(seeds=(0,), models=("quadratic",), horizons=(1,)), cfg, "/nonexistent",
+                     mixed="yes")
 
 
 @pytest.mark.parametrize("model,n,n_pad", [("ground_truth", 1, 5), ("rbfn", 2, 5)])
