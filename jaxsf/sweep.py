@@ -23,6 +23,18 @@ would cost most, get their own.  A padded run equals the unpadded one to
 round-off (the warm start repeats the last active stage,
 :func:`jaxsf.solver.shift`).
 
+Models: with ``mixed`` (the CPU default, :func:`default_mixed`) a group
+holds the runs of all three models, its LoopStatic kind is "mixed" and each
+run's model is data (RunParams.model; :mod:`jaxsf.models` and
+:mod:`jaxsf.estimation` dispatch by ``lax.switch``), so the solver and the
+loop are traced and compiled once per horizon set instead of once per model
+and horizon set: on a 2-core x86_64 CPU the cold sweep compiles 5 programs,
+not 15 (384.4 -> 286.7 s with the elemental emitter of jaxsf/__init__.py).
+Run by run (``lanes=1``) the switch index is unbatched and only the run's
+own model executes; vmapped, every model's estimator and surface run for
+every run and are selected, which is why accelerators default to one batch
+per model.
+
 Inside a group the runs are either vmapped (``lanes=0``, GPU) or mapped one
 after another with ``lax.map`` (``lanes=1``, CPU: a vmapped solver loop runs
 until its slowest lane converges and its batched ops vectorise poorly); see

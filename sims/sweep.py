@@ -9,17 +9,20 @@ sweep resumes from DIR/checkpoint.npz when rerun with the same command.
 (DIR/amp_<A>/...) and prints which model and horizon suit which surface.
 
 Execution defaults follow the backend.  CPU: one worker process per core,
-pinned to it (DIR/workers/w<i>.log, .json; :func:`worker_cpus`), one program per model and horizon bucket
-(``--strategy bucket``: N <= 5 and 6..20 share a padded program), runs one
+pinned to it (DIR/workers/w<i>.log, .json; :func:`worker_cpus`), one program per horizon bucket
+holding all three models (``--strategy bucket``: N <= 5 and 6..20 share a padded
+program; ``--mixed on``: the model is data, see jaxsf.sweep), runs one
 after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
-x86_64 CPU, 270 runs from an empty compilation cache: 384.4 s (15 programs,
-YNNPACK fusions off, see jaxsf/__init__.py), 226.2 s with a warm cache (unpinned
-workers: 390.4 s and 252.2 s); 727 s with one program per
+x86_64 CPU, 270 runs from an empty compilation cache: 286.7 s (5 programs,
+XLA:CPU's elemental emitter and YNNPACK fusions off, see jaxsf/__init__.py);
+one program per model and bucket (``--mixed off``, 15 programs) took 384.4 s
+with the MLIR emitters (226.2 s with a warm cache); 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
 steps) for one process vmapping each model's 90 padded runs.  GPU: one
-process, one vmapped program per model (``--strategy pad --lanes 0``),
-condensed QP solves (``--kkt-solver condensed``); one H100: 144.3 s (three
-worker processes sharing the GPU: 158.1 s, so the default stays one).
+process, one vmapped program per model (``--strategy pad --lanes 0
+--mixed off``), condensed QP solves (``--kkt-solver condensed``); one H100:
+144.3 s (three worker processes sharing the GPU: 158.1 s, so the default
+stays one).
 """
 from __future__ import annotations
 
