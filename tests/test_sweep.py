@@ -89,29 +89,43 @@ def test_batched_sweep_equals_single_runs(model):
 @pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
 def test_mapped_sweep_equals_single_runs(model):
     """lanes=1 (lax.map, run by run), 50-step closed loops, 2 surfaces, 2
-    horizons: the one-call batch equals each run computed alone by the sweep
-    (a batch of one) to 1e-9 (measured: bitwise), and the plain jitted
-    closed loop, another XLA program (start state and loop in one jit), to
-    1e-9 over 50 steps for the quadratic and the ground truth and over the
-    first 15 for the RBFN (measured: bitwise to step 20; then the LM fit
-    amplifies the rounding difference ~10x per step, 7e-5 in x by step 50
-    for seed 3, N = 5; equal by chance under XLA:CPU's MLIR emitters, see
-    jaxsf/__init__.py); limits hold at every step."""
+    horizons: the one-call batch equals each run computed alone
+
+    * through the same compiled program (its batch filled with copies of
+      itself): x and u to 1e-9 (measured: bitwise), so no run depends on the
+      others;
+    * by a separately compiled batch of one: x to 1e-9 (measured: bitwise in
+      a fresh process; after other tests in the same process the two
+      compilations can differ in rounding, and the OCP's nearly flat
+      directions then move u by up to 2e-8 from step ~40 while x stays
+      within 1e-12, measured for the quadratic and the RBFN);
+    * by the plain jitted closed loop (start state and loop in one jit): x to
+      1e-9 over 50 steps for the quadratic and the ground truth and over the
+      first 15 for the RBFN (measured: bitwise to step 20; then the LM fit
+      amplifies the rounding difference ~10x per step, 7e-5 by step 50 for
+      seed 3, N = 5; equal by chance under XLA:CPU's MLIR emitters, see
+      jaxsf/__init__.py);
+
+    and limits hold at every step."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3, 4), models=(model,), horizons=(2, 5))
     (group,) = sw.plan(sweep, cfg, "pad")
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    _, (logs,) = sw.make_advance((group,), 50, 1)((runs,), sw.make_init((group,), 1)((runs,)))
+    advance, init = sw.make_advance((group,), 50, 1), sw.make_init((group,), 1)
+    _, (logs,) = advance((runs,), init((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
     frame = surface_frame(cfg.surface)
     steps = 15 if model == "rbfn" else 50
     for i, key in enumerate(group.keys):
         one = sw.Group(group.static, (key,))
+        same = sw.build_runs(one, cfg, n_pad_to=len(group.keys))  # the run repeated: the batch's shapes
+        _, (log0,) = advance((same,), init((same,)))
         r1 = sw.build_runs(one, cfg, n_pad_to=1)
         _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
         log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
+        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log0.x[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log0.u[0]), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x[0]), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.x[i])[:steps], np.asarray(log2.x)[:steps], rtol=0, atol=1e-9)
     u, qd = np.asarray(logs.u), np.asarray(logs.x)[..., 6:]
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
@@ -122,8 +136,10 @@ def test_mapped_sweep_equals_single_runs(model):
 def test_mixed_sweep_equals_single_runs():
     """The CPU default program: all three models in one "mixed" batch (the
     model as data, lax.switch), lanes=1, 50-step closed loops, 1 surface, 2
-    horizons.  Every run equals the same run computed alone (by the sweep,
-    and by the plain jitted mixed closed loop) to 1e-9; limits hold.  Against
+    horizons.  Every run equals the same run computed alone (through the
+    same program, its batch filled with copies of itself: x and u; by the
+    plain jitted mixed closed loop: x, the RBFN over its first 15 steps; see
+    test_mapped_sweep_equals_single_runs) to 1e-9; limits hold.  Against
     the per-model programs: ground truth and quadratic equal to 1e-9 over
     the 50 steps (measured 1.4e-13 and 0), the RBFN over its first 15 steps
     to 1e-12 (measured: bitwise equal to step 18; from there the LM fit
@@ -135,18 +151,20 @@ def test_mixed_sweep_equals_single_runs():
     (group,) = sw.plan(sweep, cfg, "pad", mixed=True)
     assert group.static.kind == "mixed" and len(group.keys) == 6
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    _, (logs,) = sw.make_advance((group,), 50, 1)((runs,), sw.make_init((group,), 1)((runs,)))
+    advance, init = sw.make_advance((group,), 50, 1), sw.make_init((group,), 1)
+    _, (logs,) = advance((runs,), init((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
     frame = surface_frame(cfg.surface)
     for i, key in enumerate(group.keys):
         one = sw.Group(group.static, (key,))
-        r1 = sw.build_runs(one, cfg, n_pad_to=1)
-        _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
+        same = sw.build_runs(one, cfg, n_pad_to=len(group.keys))  # the run repeated, same program
+        _, (log0,) = advance((same,), init((same,)))
         spline = make_bspline(key.seed, cfg.surface)
         log2 = single(sim.make_run(spline, frame, cfg, key.horizon, seed=key.seed, model=key.model))
-        for ref in (np.asarray(log1.x[0]), np.asarray(log2.x)):
-            np.testing.assert_allclose(np.asarray(logs.x[i]), ref, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log0.x[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log0.u[0]), rtol=0, atol=1e-9)
+        n_cmp = 15 if key.model == "rbfn" else 50  # as in test_mapped_sweep_equals_single_runs
+        np.testing.assert_allclose(np.asarray(logs.x[i])[:n_cmp], np.asarray(log2.x)[:n_cmp], rtol=0, atol=1e-9)
         own = sim.LoopStatic(key.model, group.static.horizon, cfg)
         log3 = jax.jit(lambda r: sim.closed_loop(own, r, 50)[1])(
             sim.make_run(spline, frame, cfg, key.horizon, seed=key.seed))
