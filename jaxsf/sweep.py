@@ -23,17 +23,18 @@ would cost most, get their own.  A padded run equals the unpadded one to
 round-off (the warm start repeats the last active stage,
 :func:`jaxsf.solver.shift`).
 
-Models: with ``mixed`` (the CPU default, :func:`default_mixed`) a group
-holds the runs of all three models, its LoopStatic kind is "mixed" and each
-run's model is data (RunParams.model; :mod:`jaxsf.models` and
+Models: with ``mixed`` (the default for several models, :func:`default_mixed`)
+a group holds the runs of all three models, its LoopStatic kind is "mixed"
+and each run's model is data (RunParams.model; :mod:`jaxsf.models` and
 :mod:`jaxsf.estimation` dispatch by ``lax.switch``), so the solver and the
 loop are traced and compiled once per horizon set instead of once per model
-and horizon set: on a 2-core x86_64 CPU the cold sweep compiles 5 programs,
-not 15 (384.4 -> 286.7 s with the elemental emitter of jaxsf/__init__.py).
-Run by run (``lanes=1``) the switch index is unbatched and only the run's
-own model executes; vmapped, every model's estimator and surface run for
-every run and are selected, which is why accelerators default to one batch
-per model.
+and horizon set.  Run by run (``lanes=1``, CPU) the switch index is
+unbatched and only the run's own model executes: the cold sweep on a 2-core
+x86_64 CPU compiles 5 programs, not 15 (384.4 -> 286.7 s with the elemental
+emitter of jaxsf/__init__.py).  Vmapped (GPU) every model's estimator and
+surface run for every run and are selected, but the one 270-run program
+still beats three 90-run ones: on one NVIDIA H200 82.9 s against 142.5 s
+(wider batches cost little more per kernel, and one program compiles).
 
 Inside a group the runs are either vmapped (``lanes=0``, GPU) or mapped one
 after another with ``lax.map`` (``lanes=1``, CPU: a vmapped solver loop runs
@@ -528,11 +529,14 @@ def task_name(task: SweepConfig) -> str:
 
 def default_mixed(n_models: int = 3) -> bool:
     """Whether the sweep mixes its ``n_models`` models in one program per
-    horizon set: on a CPU yes when there are several (a third of the
-    compilations for three; with an unbatched model index only each run's
-    own model executes), on accelerators no (the vmapped index would run
-    every model's estimator and surface for every run)."""
-    return jax.default_backend() == "cpu" and n_models > 1
+    horizon set: yes when there are several, on every backend.  On a CPU
+    (run by run) only each run's own model executes and a third of the
+    programs compile (2-core x86_64: 384.4 -> 286.7 s cold, with the
+    elemental emitter).  On a GPU (vmapped) every model's estimator and
+    surface run for every run and are selected, yet one 270-run program
+    beats three 90-run ones (one NVIDIA H200, cold: 82.9 s against 142.5 s;
+    docs/results/h200_session7)."""
+    return n_models > 1
 
 
 def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy: str = "pad",

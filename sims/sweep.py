@@ -19,10 +19,12 @@ one program per model and bucket (``--mixed off``, 15 programs) took 384.4 s
 with the MLIR emitters (226.2 s with a warm cache); 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
 steps) for one process vmapping each model's 90 padded runs.  GPU: one
-process, one vmapped program per model (``--strategy pad --lanes 0
---mixed off``), condensed QP solves (``--kkt-solver condensed``); one H100:
-144.3 s (three worker processes sharing the GPU: 158.1 s, so the default
-stays one).
+process, one vmapped program of all 270 runs (``--strategy pad --lanes 0
+--mixed on``), condensed QP solves (``--kkt-solver condensed``); one NVIDIA
+H200, empty cache: 82.9 s and 105.4 s (two runs), warm cache 74.0 s; one
+program per model (``--mixed off``) 142.5 s on the same card (one H100,
+session 5: 144.3 s; three worker processes sharing the GPU: 158.1 s, so the
+default stays one process).
 """
 from __future__ import annotations
 
@@ -66,7 +68,7 @@ def _parse(argv):
                         "auto (default): bucket on a CPU, pad on a GPU")
     p.add_argument("--mixed", default="auto", choices=("auto", "on", "off"),
                    help="on: one program for all models per horizon set (the model is data); off: one per model; "
-                        "auto (default): on on a CPU with several models, off on a GPU")
+                        "auto (default): on with several models")
     p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
     p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
                    help="plant (default: the paper's double integrator)")

@@ -193,6 +193,7 @@ def test_plan_and_tasks_mixed():
     assert sorted(sw.task_name(t) for t in tasks) == ["mixed_N1-2-5", "mixed_N10-15-20", "mixed_N30", "mixed_N40",
                                                         "mixed_N50"]
     assert all(t.models == sweep.models for t in tasks)
+    assert sw.default_mixed(3) and not sw.default_mixed(1)  # mixed whenever there is something to mix
     runs = sw.build_runs(groups[2], cfg, n_pad_to=1)
     assert np.asarray(runs.model).tolist() == [jaxsf.models.kind_index(k.model) for k in groups[2].keys]
     bad = sim.make_run(make_bspline(0, cfg.surface), surface_frame(cfg.surface), cfg, 5)
