@@ -21,7 +21,10 @@ a 2-core x86_64 CPU, jax 0.10.2:
   13.0 -> 8.6 s, RBFN N = 50 16.5 -> 10.3 s, quadratic N = 10..20 11.1 ->
   6.5 s, and its 50 steps run 6-14 % faster (1.27 -> 1.09 s, 1.22 -> 1.09 s,
   1.15 -> 1.08 s).  Compilation is a third of a cold CPU sweep.  Results
-  change at round-off level (different fused kernels).
+  change at round-off level (different fused kernels).  Not everywhere
+  faster: single solves with one XLA thread (``sims.bench_mpc``) take a
+  median 1.13x as long (0.83-1.67x over 27 model/horizon rows;
+  docs/results/cpu_bench_mpc_latency_v5).
 """
 import os as _os
 
