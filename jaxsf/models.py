@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxsf.config import MODEL_KINDS
 from jaxsf.surfaces import BSpline, bspline_height
 
 
@@ -59,8 +60,8 @@ _HEIGHT = {"quadratic": quadratic_height, "rbfn": rbfn_height, "ground_truth": b
 _PARAMS = {"quadratic": QuadraticParams, "rbfn": RBFNParams, "ground_truth": BSpline}
 
 
-# The concrete kinds, in the order of MixedParams.kind.
-KINDS = ("quadratic", "rbfn", "ground_truth")
+# The concrete kinds (the configuration's), in the order of MixedParams.kind.
+KINDS = MODEL_KINDS
 MIXED = "mixed"
 
 

@@ -235,6 +235,7 @@ def _init_one(static: sim.LoopStatic):
     return jax.jit(lambda r: sim.loop_init(static, r))
 
 
+@functools.lru_cache(maxsize=16)
 def make_init(groups: Tuple[Group, ...], lanes: int = 0):
     """(runs per group) -> (LoopState per group), all groups in one call.
 
