@@ -177,7 +177,7 @@ class TaskConfig:
         _finite("v_ref", self.v_ref)
 
 
-KKT_SOLVERS = ("riccati", "condensed")
+KKT_SOLVERS = ("riccati", "condensed", "fused")
 
 
 @dataclass(frozen=True)
@@ -206,14 +206,20 @@ class MPCConfig:
     # Linear solver of the barrier QP: "riccati" (O(N) sequential stages; the
     # fastest on a CPU) or "condensed" (states eliminated, dense Cholesky of
     # the 6N x 6N reduced Hessian; O(N^3) flops but no sequential loop, for
-    # GPUs).  Same step up to round-off (jaxsf.solver.condensed_solve).
+    # GPUs) or "fused" (the Riccati recursion as one Pallas/Triton kernel
+    # per problem, jaxsf.riccati_kernel; GPUs; elsewhere it runs in Pallas'
+    # slow interpreter, for checking).  Same step up to round-off.
     kkt_solver: str = "riccati"
+    # Triton warps per problem of the "fused" kernel (speed only).
+    num_warps: int = 2
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
         if not isinstance(self.kkt_solver, str) or self.kkt_solver not in KKT_SOLVERS:
             raise ValueError(f"kkt_solver must be one of {KKT_SOLVERS}, got {self.kkt_solver!r}")
         _int_in("unroll", self.unroll, 1, 10000)
+        if self.num_warps not in (1, 2, 4, 8):
+            raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
         _positive("obj_scale", self.obj_scale, upper=1e12)

@@ -206,12 +206,20 @@ def fig6(timing: Optional[Dict], path: str) -> None:
     plt.close(fig)
 
 
-def fig4(spline_height, path_xy: np.ndarray, path: str, title: str = "") -> None:
-    """Fig. 4: a surface (contours) with the task frame's path (surface frame)."""
+def fig4(height, path_xy: np.ndarray, path: str, title: str = "") -> None:
+    """Fig. 4: a surface (contours) with the task frame's path (surface frame).
+
+    ``height(x, y)`` takes arrays of surface-frame coordinates [m] of one
+    shape and returns s(x, y) [m] of that shape: it is called twice (the
+    121 x 201 grid and the path), not once per point, because on an
+    accelerator every call is a dispatch and a device-to-host copy (per point
+    that was ~24 s of a GPU sweep's 107 s, session 7).
+    """
     plt = _plt()
     xs = np.linspace(0.2, 1.4, 121)
     ys = np.linspace(-1.1, 1.1, 201)
-    Z = np.array([[spline_height(x, y) for x in xs] for y in ys])
+    X, Y = np.meshgrid(xs, ys)
+    Z = np.asarray(height(X, Y), dtype=float).reshape(X.shape)
     fig, axs = plt.subplots(1, 2, figsize=(10, 4.6), gridspec_kw={"width_ratios": [1, 1.4]})
     c = axs[0].contourf(xs, ys, Z * 1e3, levels=30, cmap="viridis")
     fig.colorbar(c, ax=axs[0], label="s(x, y) [mm]")
@@ -223,9 +231,8 @@ def fig4(spline_height, path_xy: np.ndarray, path: str, title: str = "") -> None
     axs[0].set_title("top view")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     axs[1].remove()
-    X, Y = np.meshgrid(xs, ys)
     ax3.plot_surface(X, Y, Z * 1e3, cmap="viridis", alpha=0.8, linewidth=0)
-    zp = np.array([spline_height(x, y) for x, y in path_xy[:, :2]])
+    zp = np.asarray(height(path_xy[:, 0], path_xy[:, 1]), dtype=float).reshape(-1)
     ax3.plot(path_xy[:, 0], path_xy[:, 1], zp * 1e3 + 2, "r-", lw=2)
     ax3.set_xlabel("x [m]")
     ax3.set_ylabel("y [m]")

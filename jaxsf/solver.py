@@ -307,6 +307,10 @@ def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r):
     """The barrier QP step by the linear solver ``cfg.kkt_solver`` names."""
     if cfg.kkt_solver == "condensed":
         return condensed_solve(dt, Q, q, R, r)
+    if cfg.kkt_solver == "fused":
+        from jaxsf.riccati_kernel import riccati_solve_fused
+
+        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps)
     return riccati_solve(dt, Q, q, R, r, unroll=cfg.unroll)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
-KKT_CHOICES = ("auto", "riccati", "condensed")
+KKT_CHOICES = ("auto", "riccati", "condensed", "fused")
 
 
 def use_all_cpu_cores() -> None:
@@ -22,8 +22,11 @@ def add_solver_options(p) -> None:
     p.add_argument("--unroll", type=int, default=None,
                    help="Riccati stages per scan iteration (MPCConfig.unroll, default 1; speed only)")
     p.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
-                   help="barrier-QP linear solver: riccati (CPU), condensed (dense Cholesky, GPU); "
+                   help="barrier-QP linear solver: riccati (CPU), condensed (dense Cholesky, GPU), fused "
+                        "(Riccati recursion as one Pallas kernel per problem, GPU); "
                         "auto: condensed on a GPU, riccati otherwise")
+    p.add_argument("--num-warps", type=int, default=None,
+                   help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
 
 
 def kkt_solver(name: str) -> str:
@@ -40,4 +43,6 @@ def apply_solver_options(cfg, args):
     kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
     if args.unroll is not None:
         kw["unroll"] = args.unroll
+    if getattr(args, "num_warps", None) is not None:
+        kw["num_warps"] = args.num_warps
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))

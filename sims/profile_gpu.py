@@ -40,7 +40,7 @@ from typing import Dict
 
 import numpy as np
 
-PARTS = ("micro", "loop", "trace")
+PARTS = ("micro", "fused", "loop", "trace")
 
 
 def aggregate_trace(path: str, device_tag: str = "/device:") -> Dict:
@@ -129,6 +129,35 @@ def micro(batch: int = 270, N: int = 50):
         fr = jax.jit(jax.vmap(lambda *a, u=u: solver.riccati_solve(0.01, *a, unroll=u)))
         line += f" unroll {u} {_median_ms(fr, Q, q, R, r):.3f} ms;"
     print(line, flush=True)
+    fused(batch, N)
+
+
+def fused(batch: int = 270, N: int = 50):
+    """The fused Riccati kernel (jaxsf.riccati_kernel) against riccati_solve:
+    largest relative difference of the step on fresh random SPD problems,
+    and the median time of a batched call per Triton warp count."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsf import solver
+    from jaxsf.riccati_kernel import riccati_solve_fused
+
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(1), 4)
+    Q = jax.random.normal(k1, (batch, N, 12, 12))
+    Q = Q @ jnp.swapaxes(Q, -1, -2) / 12 + 0.1 * jnp.eye(12)
+    q, r = jax.random.normal(k2, (batch, N, 12)), jax.random.normal(k4, (batch, N, 6))
+    R = 0.5 + jax.random.uniform(k3, (batch, N, 6))
+    ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
+    line = f"micro fused B={batch} N={N}:"
+    for w in (1, 2, 4, 8):
+        f = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a, num_warps=w)))
+        try:
+            got = f(Q, q, R, r)
+            err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
+            line += f" warps {w} {_median_ms(f, Q, q, R, r):.3f} ms (rel diff {err:.1e});"
+        except Exception as exc:  # a Triton lowering failure is a result here, not a crash
+            line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
+    print(line, flush=True)
 
 
 def _group_program(model: str, kkt: str, chunk: int, steps: int):
@@ -138,7 +167,9 @@ def _group_program(model: str, kkt: str, chunk: int, steps: int):
     cfg0 = config.default_config()
     cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, kkt_solver=kkt),
                        sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
-    g = sw.plan(config.SweepConfig(models=(model,)), cfg, "pad")[0]
+    # "mixed": the GPU sweep's program, all three models in one padded batch.
+    models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
+    g = sw.plan(config.SweepConfig(models=models), cfg, "pad", mixed=model == "mixed")[0]
     runs = sw.build_runs(g, cfg)
     return runs, sw.make_init((g,), 0)((runs,)), sw.make_advance((g,), chunk, 0)
 
@@ -188,8 +219,9 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
-    ap.add_argument("--kkt-solver", default="condensed", choices=("condensed", "riccati"))
-    ap.add_argument("--models", nargs="+", default=["ground_truth", "quadratic", "rbfn"])
+    ap.add_argument("--kkt-solver", default="condensed", choices=("condensed", "riccati", "fused"))
+    ap.add_argument("--models", nargs="+", default=["ground_truth", "quadratic", "rbfn"],
+                    help="models of the loop/trace parts; 'mixed' = the sweep's one program of all models")
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     args = ap.parse_args(argv)
     import jax
@@ -200,6 +232,8 @@ def main(argv=None):
     for part in args.parts:
         if part == "micro":
             micro()
+        elif part == "fused":
+            fused()
         elif part == "loop":
             loop(args.models, args.kkt_solver)
         else:

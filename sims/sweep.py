@@ -416,8 +416,8 @@ def _fig4(cfg, key, log, path):
     fr = surface_frame(cfg.surface)
     P = jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool)))(
         jnp.asarray(log.x))
-    h = jax.jit(lambda x, y: bspline_height(sp, x, y))
-    report.fig4(lambda x, y: float(h(x, y)), np.asarray(P), path,
+    h = jax.jit(lambda x, y: jax.vmap(bspline_height, (None, 0, 0))(sp, x.reshape(-1), y.reshape(-1)).reshape(x.shape))
+    report.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
                 title=f"surface {key.seed} and the task-frame path ({key.name})")
 
 

@@ -516,6 +516,27 @@ def test_condensed_solve_equals_riccati(n):
     assert not np.all(np.isfinite(np.asarray(solver.condensed_solve(0.01, *bad)[0])))
 
 
+@pytest.mark.parametrize("n", [1, 2, 9, 50])
+def test_fused_riccati_kernel_equals_riccati(n):
+    """The fused Riccati kernel (jaxsf.riccati_kernel, Pallas; interpreted off
+    a GPU), vmapped over a batch of 3 as the sweep runs it, gives the steps of
+    riccati_solve to 1e-10 relative on random SPD LQ problems, and a
+    non-finite step when the reduced Hessian is indefinite."""
+    from jaxsf.riccati_kernel import riccati_solve_fused
+
+    rng = np.random.default_rng(23 + n)
+    probs = [_random_lq(rng, n) for _ in range(3)]
+    Q, q, R, r = (jnp.stack(a) for a in zip(*probs))
+    ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
+    got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
+    for a, b in zip(ref, got):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape
+        assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))
+    bad = _random_lq(np.random.default_rng(3), n, indefinite=True)
+    assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad)[0])))
+
+
 def _blockdiag(Q):
     n = Q.shape[0]
     out = np.zeros((12 * n, 12 * n))
@@ -524,13 +545,15 @@ def _blockdiag(Q):
     return out
 
 
+@pytest.mark.parametrize("kkt", ["condensed", "fused"])
 @pytest.mark.parametrize("kind", KINDS)
-def test_condensed_kkt_solver_matches_ipopt_and_riccati(small, kind):
-    """The whole SQP with the condensed linear solver: the same acceptance
-    checks against IPOPT as the default (objective, IPOPT-scaled KKT), and the
-    same solutions as the Riccati solver (objective to 1e-9 relative)."""
+def test_other_kkt_solvers_match_ipopt_and_riccati(small, kind, kkt):
+    """The whole SQP with the condensed linear solver and with the fused
+    Riccati kernel (in Pallas' interpreter here): the same acceptance checks
+    against IPOPT as the default (objective, IPOPT-scaled KKT), and the same
+    solutions as the Riccati solver (objective to 1e-9 relative)."""
     inst, s_ric = small[kind]
-    cfg = dataclasses.replace(CFG.mpc, kkt_solver="condensed")
+    cfg = dataclasses.replace(CFG.mpc, kkt_solver=kkt)
     sol, status, stats = jax.block_until_ready(batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"]))
     s = dict(sol=sol, status=np.asarray(status), stats=stats, ipopt=s_ric["ipopt"])
     idx = list(range(len(inst["label"])))
