@@ -149,23 +149,28 @@ def fused(batch: int = 270, N: int = 50):
     R = 0.5 + jax.random.uniform(k3, (batch, N, 6))
     ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
     line = f"micro fused B={batch} N={N}:"
+    best = (float("inf"), None)
     for w in (1, 2, 4, 8):
         f = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a, num_warps=w)))
         try:
             got = f(Q, q, R, r)
             err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
-            line += f" warps {w} {_median_ms(f, Q, q, R, r):.3f} ms (rel diff {err:.1e});"
+            ms = _median_ms(f, Q, q, R, r)
+            line += f" warps {w} {ms:.3f} ms (rel diff {err:.1e});"
+            if err <= 1e-10:
+                best = min(best, (ms, w))
         except Exception as exc:  # a Triton lowering failure is a result here, not a crash
             line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
     print(line, flush=True)
+    print(f"micro fused best_warps {best[1]}", flush=True)
 
 
-def _group_program(model: str, kkt: str, chunk: int, steps: int):
+def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int = 2):
     from jaxsf import config
     from jaxsf import sweep as sw
 
     cfg0 = config.default_config()
-    cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, kkt_solver=kkt),
+    cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, kkt_solver=kkt, num_warps=num_warps),
                        sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
@@ -174,11 +179,11 @@ def _group_program(model: str, kkt: str, chunk: int, steps: int):
     return runs, sw.make_init((g,), 0)((runs,)), sw.make_advance((g,), chunk, 0)
 
 
-def loop(models, kkt: str, chunk: int = 25):
+def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2):
     import jax
 
     for model in models:
-        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk)
+        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk, num_warps)
         t0 = time.perf_counter()
         s, _ = jax.block_until_ready(adv((runs,), s))
         t_first = time.perf_counter() - t0
@@ -192,10 +197,10 @@ def loop(models, kkt: str, chunk: int = 25):
               flush=True)
 
 
-def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20):
+def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_warps: int = 2):
     import jax
 
-    runs, s, adv = _group_program(model, kkt, steps, 2 * steps)
+    runs, s, adv = _group_program(model, kkt, steps, 2 * steps, num_warps)
     s, _ = jax.block_until_ready(adv((runs,), s))
     d = os.path.join(out, f"trace_{model}_{kkt}")
     t0 = time.perf_counter()
@@ -223,6 +228,7 @@ def main(argv=None):
     ap.add_argument("--models", nargs="+", default=["ground_truth", "quadratic", "rbfn"],
                     help="models of the loop/trace parts; 'mixed' = the sweep's one program of all models")
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
+    ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     args = ap.parse_args(argv)
     import jax
 
@@ -235,9 +241,9 @@ def main(argv=None):
         elif part == "fused":
             fused()
         elif part == "loop":
-            loop(args.models, args.kkt_solver)
+            loop(args.models, args.kkt_solver, num_warps=args.num_warps)
         else:
-            trace(args.models[0], args.kkt_solver, args.out)
+            trace(args.models[0], args.kkt_solver, args.out, num_warps=args.num_warps)
 
 
 if __name__ == "__main__":
