@@ -511,14 +511,60 @@ def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600, mixed: bo
     tasks = [SweepConfig(seeds=sweep.seeds, models=ms, horizons=hs) for ms in groups
              for hs in horizon_buckets(sweep.horizons, strategy)]
 
+    return sorted(tasks, key=lambda t: task_cost(t, n_steps), reverse=True)
+
+
+def task_cost(task: SweepConfig, n_steps: int = 600) -> float:
+    """Estimated cost of a task [relative seconds] (see :func:`sweep_tasks`)."""
     def per_step_ms(model, n):
         base = 0.3 + 0.25 * n
         return {"quadratic": base, "ground_truth": 1.2 * base}.get(model, 1.2 * base + 0.5)
 
-    def cost(t):
-        return 20.0 + len(t.seeds) * n_steps * 1e-3 * sum(per_step_ms(m, n) for m in t.models for n in t.horizons)
+    return 20.0 + len(task.seeds) * n_steps * 1e-3 * sum(per_step_ms(m, n) for m in task.models
+                                                         for n in task.horizons)
 
-    return sorted(tasks, key=cost, reverse=True)
+
+def pick_task(remaining: Dict[str, float], now: float, others_free: Sequence[float],
+              max_search: int = 20000) -> str:
+    """The task a worker that is free at ``now`` should take next.
+
+    ``remaining``: name -> estimated duration of the tasks no worker has
+    taken; ``others_free``: when each other worker is predicted to be free
+    (same time unit).  Returns the task whose choice now allows the smallest
+    makespan when the rest are then split optimally over all workers (brute
+    force over the assignments: static sums per worker, a lower bound of
+    what list scheduling achieves), ties broken longest first.  Where the
+    search would exceed ``max_search`` assignments, the longest task (list
+    scheduling, longest first).
+
+    Why: with 5 tasks on 2 workers, longest-first put the N = 50, N = 30
+    and N <= 5 buckets on one worker (307 s against 272 s, fresh-clone
+    sweep of session 8) where {50, 40} and {10-20, 30, <= 5} split evenly.
+    Deterministic.
+    """
+    import itertools
+
+    if not remaining:
+        raise ValueError("pick_task needs at least one remaining task")
+    names = sorted(remaining, key=lambda n: (-remaining[n], n))
+    rest_n = len(names) - 1
+    n_workers = 1 + len(others_free)
+    if n_workers ** rest_n * len(names) > max_search:
+        return names[0]
+    base = [max(now, float(f)) for f in others_free]
+    best, best_span = names[0], float("inf")
+    for c in names:
+        rest = [remaining[n] for n in names if n != c]
+        loads0 = [now + remaining[c]] + base
+        span = float("inf")
+        for assign in itertools.product(range(n_workers), repeat=len(rest)):
+            loads = list(loads0)
+            for w, d in zip(assign, rest):
+                loads[w] += d
+            span = min(span, max(loads))
+        if span < best_span * (1.0 - 1e-12):
+            best, best_span = c, span
+    return best
 
 
 def task_name(task: SweepConfig) -> str:

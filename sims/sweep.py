@@ -245,12 +245,13 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     13-30 s per program), which holds the GIL, so threads do not overlap it
     (measured); processes compile and run on all cores.
 
-    The tasks are not split in advance: every worker takes the longest task
-    not yet taken (list scheduling, longest first; a task is claimed by
-    creating its file in ``workers/claims_<token>/`` exclusively, the token
-    new for every sweep process, so workers left over from a killed sweep
-    cannot claim for this one).  Estimated costs only order the tasks, so a
-    worker that drew cheap tasks takes more.  Finished runs go to the shared
+    The tasks are not split in advance: a worker that is free takes, of the
+    tasks not yet taken, the one that keeps the predicted makespan smallest
+    (:func:`_next_task`; a task is claimed by creating its file in
+    ``workers/claims_<token>/`` exclusively, the token new for every sweep
+    process, so workers left over from a killed sweep cannot claim for this
+    one).  Estimated costs only guide the choice, each decision is taken
+    when a worker is free, so a worker that drew cheap tasks takes more.  Finished runs go to the shared
     run store and each task keeps its own checkpoint
     (``checkpoint_<task>.npz``), so an interrupted sweep resumes with the
     same command, whichever worker picks a task up.
@@ -364,8 +365,46 @@ def _exit_with_parent():
     threading.Thread(target=watch, daemon=True).start()
 
 
+def _next_task(claims: str, by_name, n_steps: int, n_workers: int):
+    """The task this (free) worker should claim next, or None when every
+    task is taken: :func:`jaxsf.sweep.pick_task` over the unclaimed tasks,
+    with the other workers predicted free when their claimed tasks end
+    (claim time, the claim file's mtime, plus the estimated cost scaled by
+    actual/estimated time of the tasks finished so far, ``<name>.done``)."""
+    import json
+
+    from jaxsf.sweep import pick_task, task_cost
+
+    est = {n: task_cost(t, n_steps) for n, t in by_name.items()}
+    files = set(os.listdir(claims))
+    remaining = {n: c for n, c in est.items() if n not in files}
+    if not remaining:
+        return None
+    done = {}
+    for n in est:
+        if n + ".done" in files:
+            try:
+                with open(os.path.join(claims, n + ".done")) as f:
+                    done[n] = float(json.load(f)["wall_s"])
+            except (OSError, ValueError, KeyError, TypeError):
+                pass
+    scale = sum(done.values()) / sum(est[n] for n in done) if done else 1.0
+    now = time.time()
+    others = []
+    for n in est:
+        if n in files and n not in done:
+            try:
+                others.append(os.stat(os.path.join(claims, n)).st_mtime + scale * est[n])
+            except OSError:
+                others.append(now + scale * est[n])
+    others = sorted(others, reverse=True)[:max(n_workers - 1, 0)]
+    others += [now] * (n_workers - 1 - len(others))  # idle workers
+    return pick_task({n: scale * c for n, c in remaining.items()}, now, others)
+
+
 def worker_main(args) -> int:
-    """A worker process: take the longest task no other worker has taken,
+    """A worker process: take the task that keeps the predicted makespan
+    smallest among those no other worker has taken (:func:`_next_task`),
     run it, repeat (one program at a time)."""
     from jaxsf import report
     from jaxsf.sweep import atomic_write_json, run_sweep, sweep_tasks, task_name
@@ -381,8 +420,13 @@ def worker_main(args) -> int:
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     t0 = time.perf_counter()
     tasks = []
-    for task in sweep_tasks(sweep, strategy, cfg.sim.n_steps, mixed=mixed):  # longest first
-        name = task_name(task)
+    n_workers = int(spec.split("/")[1])
+    by_name = {task_name(t): t for t in sweep_tasks(sweep, strategy, cfg.sim.n_steps, mixed=mixed)}
+    while True:
+        name = _next_task(claims, by_name, cfg.sim.n_steps, n_workers)
+        if name is None:
+            break
+        task = by_name[name]
         try:  # claim the task: exactly one worker creates its file
             os.close(os.open(os.path.join(claims, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
@@ -393,6 +437,7 @@ def worker_main(args) -> int:
             print("note:", p)
         tasks.append({"models": list(task.models), "horizons": list(task.horizons), "computed": res.computed,
                       "wall_s": res.wall_s, "first_call_s": res.compile_s})
+        atomic_write_json(os.path.join(claims, name + ".done"), {"wall_s": res.wall_s})
         print(f"worker {i}: {'+'.join(task.models)} N={list(task.horizons)}: {res.computed} runs in {res.wall_s:.1f} s "
               f"(first call {res.compile_s:.1f} s)", flush=True)
     wall = time.perf_counter() - t0

@@ -388,3 +388,34 @@ def test_worker_cpus_partition_the_cores(ncpu, n, offset):
         assert all(len(g) == 1 for g in groups) and set().union(*groups) == cpus
     with pytest.raises(ValueError, match="worker index"):
         worker_cpus(n, n, cpus)
+
+
+def test_pick_task_splits_the_cpu_buckets_evenly():
+    """With the estimated costs of the 5 mixed CPU tasks and 2 workers, the
+    choices give the even split {N50, N40} / {N10-20, N30, N<=5} that
+    longest-first misses; a lone task or a too-large search falls back to the
+    longest; the estimates are those sweep_tasks orders by."""
+    from jaxsf.sweep import pick_task, sweep_tasks, task_cost, task_name
+
+    from jaxsf.config import SweepConfig
+
+    tasks = sweep_tasks(SweepConfig(), "bucket", mixed=True)
+    est = {task_name(t): task_cost(t) for t in tasks}
+    assert list(est) == ["mixed_N50", "mixed_N10-15-20", "mixed_N40", "mixed_N30", "mixed_N1-2-5"]
+    assert sorted(est.values(), reverse=True) == list(est.values())
+    # simulate two workers taking decisions as they become free
+    free, remaining, load = [0.0, 0.0], dict(est), [[], []]
+    while remaining:
+        w = min(range(2), key=lambda i: (free[i], i))
+        pick = pick_task(remaining, free[w], [free[1 - w]])
+        load[w].append(pick)
+        free[w] += remaining.pop(pick)
+    spans = sorted(sum(est[n] for n in ws) for ws in load)
+    assert {frozenset(ws) for ws in load} == {frozenset({"mixed_N50", "mixed_N40"}),
+                                             frozenset({"mixed_N10-15-20", "mixed_N30", "mixed_N1-2-5"})}
+    # longest first would have been worse
+    assert spans[1] < est["mixed_N50"] + est["mixed_N30"] + est["mixed_N1-2-5"]
+    assert pick_task({"a": 1.0}, 0.0, [5.0]) == "a"
+    assert pick_task({f"t{i}": float(i) for i in range(12)}, 0.0, [0.0] * 7) == "t11"  # 8^11: longest
+    with pytest.raises(ValueError):
+        pick_task({}, 0.0, [])
