@@ -537,6 +537,24 @@ def test_fused_riccati_kernel_equals_riccati(n):
     assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad)[0])))
 
 
+def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda():
+    """Without a GPU: the vmapped kernel lowers for CUDA (Pallas -> Triton IR,
+    where unsupported ops or non-power-of-two blocks fail) to exactly one
+    Triton custom call whose grid is the batch.  Compiling that IR to PTX
+    needs the GPU machine (sims.profile_gpu fused)."""
+    import re
+
+    from jaxsf.riccati_kernel import riccati_solve_fused
+
+    B, N = 4, 50
+    args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)))
+    f = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, num_warps=2, interpret=False)))
+    txt = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    calls = re.findall(r"custom_call @__gpu\$xla\.gpu\.triton", txt)
+    assert len(calls) == 1, txt[:2000]
+    assert re.search(r"grid_x = 4 : i32, grid_y = 1 : i32, grid_z = 1 : i32", txt)
+
+
 def _blockdiag(Q):
     n = Q.shape[0]
     out = np.zeros((12 * n, 12 * n))
