@@ -218,7 +218,8 @@ class MPCConfig:
         if not isinstance(self.kkt_solver, str) or self.kkt_solver not in KKT_SOLVERS:
             raise ValueError(f"kkt_solver must be one of {KKT_SOLVERS}, got {self.kkt_solver!r}")
         _int_in("unroll", self.unroll, 1, 10000)
-        if self.num_warps not in (1, 2, 4, 8):
+        _int_in("num_warps", self.num_warps, 1, 8)
+        if self.num_warps not in (1, 2, 4, 8):  # an int by now: Triton takes powers of two
             raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
