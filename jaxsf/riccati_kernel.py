@@ -36,22 +36,21 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.experimental import pallas as pl
 
-NU, NX = 6, 12
+from jaxsf import ocp
+
+NU, NX = ocp.NU, ocp.NX
 NUP, NXP = 8, 16  # padded sizes (powers of two)
 
 
-def _matrices(dt: float):
-    """Padded A (16, 16), A^T, B (16, 8), B^T (8, 16) of the double integrator
-    x+ = A x + B u, A = [[I, dt I], [0, I]], B = [[dt^2/2 I], [dt I]]."""
-    A = np.zeros((NXP, NXP))
-    A[:NX, :NX] = np.block([[np.eye(NU), dt * np.eye(NU)], [np.zeros((NU, NU)), np.eye(NU)]])
-    B = np.zeros((NXP, NUP))
-    B[:NU, :NU] = 0.5 * dt * dt * np.eye(NU)
-    B[NU:NX, :NU] = dt * np.eye(NU)
-    return A, A.T.copy(), B, B.T.copy()
+def _matrices(dt: float, dtype):
+    """A (16, 16), A^T, B (16, 8), B^T (8, 16): :func:`jaxsf.ocp.dynamics_matrices`
+    zero-padded to the kernel's block sizes."""
+    A, B = ocp.dynamics_matrices(dt)
+    Ap = jnp.zeros((NXP, NXP), dtype).at[:NX, :NX].set(A)
+    Bp = jnp.zeros((NXP, NUP), dtype).at[:NX, :NU].set(B)
+    return Ap, Ap.T, Bp, Bp.T
 
 
 def _mm(a, b):
@@ -153,7 +152,7 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     qp = jnp.zeros((N, NXP), f64).at[:, :NX].set(q)
     Rp = jnp.ones((N, NUP), f64).at[:, :NU].set(R)
     rp = jnp.zeros((N, NUP), f64).at[:, :NU].set(r)
-    mats = [jnp.asarray(m, f64) for m in _matrices(dt)]
+    mats = _matrices(dt, f64)
     if interpret:
         barrier = lambda: None  # noqa: E731  (sequential semantics)
         params = {}

@@ -9,6 +9,9 @@ Parts (several may be given; each prints lines tagged with its name):
   300 x 300 reduced Hessian, its two triangular solves, LU, and the whole
   ``condensed_solve`` and ``riccati_solve`` (unroll 1, 5, 10, 50); median of
   10 calls after a warm-up.
+* ``fused``: the fused Riccati kernel (``kkt_solver="fused"``) on the same
+  batch: its largest relative difference from ``riccati_solve`` and its
+  median time per Triton warp count (1, 2, 4, 8), then the best warp count.
 * ``loop``: one padded program per model (strategy pad, lanes 0, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
@@ -129,7 +132,6 @@ def micro(batch: int = 270, N: int = 50):
         fr = jax.jit(jax.vmap(lambda *a, u=u: solver.riccati_solve(0.01, *a, unroll=u)))
         line += f" unroll {u} {_median_ms(fr, Q, q, R, r):.3f} ms;"
     print(line, flush=True)
-    fused(batch, N)
 
 
 def fused(batch: int = 270, N: int = 50):

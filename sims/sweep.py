@@ -251,8 +251,8 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     ``workers/claims_<token>/`` exclusively, the token new for every sweep
     process, so workers left over from a killed sweep cannot claim for this
     one).  Estimated costs only guide the choice, each decision is taken
-    when a worker is free, so a worker that drew cheap tasks takes more.  Finished runs go to the shared
-    run store and each task keeps its own checkpoint
+    when a worker is free, so a worker that drew cheap tasks takes more.
+    Finished runs go to the shared run store and each task keeps its own checkpoint
     (``checkpoint_<task>.npz``), so an interrupted sweep resumes with the
     same command, whichever worker picks a task up.
     """
