@@ -157,32 +157,38 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
     cfg = static.cfg
     st = static.ocp
     key, sk = jax.random.split(s.key)
-    sc, fault = _faulty_scan(static, run, s.x, sk, s.k)
-    # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
-    prev = s.est
-    if static.differentiable and static.detach_estimate:
-        prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
-    stepped = estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
-                                        fixed_iter=static.differentiable)
-    est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
-    data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
-    warm = solver.shift(s.sol, run.horizon)
-    if static.differentiable:
-        warm = jax.lax.stop_gradient(warm)
-        sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)
-    else:
-        sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
-    u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
-    x_next, pstate = plants.plant_advance(static.plant, run.plant, s.pstate, s.x, u, cfg.sim.dt)
-    # A failed solve is not a warm start: keep the shifted previous plan.
-    sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
-    ev = tasks.task_params(cfg.task)
-    e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
-    if run.faults is not None:  # a surface step is part of the true surface
-        from jaxsf import faults
+    # The named scopes (sf_*) label the HLO ops by stage for profiles
+    # (sims.profile_gpu trace); they change no numbers.
+    with jax.named_scope("sf_sensor"):
+        sc, fault = _faulty_scan(static, run, s.x, sk, s.k)
+    with jax.named_scope("sf_estimate"):
+        # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
+        prev = s.est
+        if static.differentiable and static.detach_estimate:
+            prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
+        stepped = estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
+                                            fixed_iter=static.differentiable)
+        est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
+    with jax.named_scope("sf_mpc"):
+        data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
+        warm = solver.shift(s.sol, run.horizon)
+        if static.differentiable:
+            warm = jax.lax.stop_gradient(warm)
+            sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)
+        else:
+            sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
+        u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
+        # A failed solve is not a warm start: keep the shifted previous plan.
+        sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
+    with jax.named_scope("sf_plant"):
+        x_next, pstate = plants.plant_advance(static.plant, run.plant, s.pstate, s.x, u, cfg.sim.dt)
+        ev = tasks.task_params(cfg.task)
+        e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
+        if run.faults is not None:  # a surface step is part of the true surface
+            from jaxsf import faults
 
-        e = faults.true_errors(run.faults, e, x_next, run.frame, cfg)
-    cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
+            e = faults.true_errors(run.faults, e, x_next, run.frame, cfg)
+        cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
     log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
                   est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate),
                   fault, est.n_gated)

@@ -474,94 +474,99 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
         return (~s.done) & (s.it < cfg.max_iter)
 
     def body(s: _IPState):
-        sol, E, J = s.sol, s.E, s.J
-        sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
-        mu = sol.mu
-        w = data.task.weights
-        # Barrier QP data (primal-dual Hessian, barrier gradient); padding
-        # stages get R = 1 and no gradient, so their steps are exactly zero.
-        gu, gx = _cost_gradients(data, c, sol.U, E, J)
-        sig_u = sol.zl_u / sl_u + sol.zu_u / su_u
-        sig_x = sol.zl_x / sl_x + sol.zu_x / su_x
-        r = gu + m * (-mu / sl_u + mu / su_u)
-        q = gx + m * (-mu / sl_x + mu / su_x)
-        R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
-        Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-        if exact:
-            # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
-            # Riccati pivots are the Schur complements of the reduced Hessian,
-            # so a non-positive pivot (non-finite step) means it is not positive
-            # definite: then the iteration takes no step and the next one
-            # uses the Gauss-Newton Hessian (always positive definite).
-            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
-        dU, dX = qp_step(cfg, st.dt, Q, q, R, r)
-        step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
-        dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
-        # Fraction to boundary (primal and dual separately), active stages only.
-        tau = jnp.maximum(0.99, 1.0 - mu)
-        dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)
-        a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dUa, tau), _ftb(su_u, -dUa, tau)),
-                          jnp.minimum(_ftb(sl_x, dXa, tau), _ftb(su_x, -dXa, tau)))
-        m_ok = m * step_ok
-        dzl_u = m_ok * (mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU)
-        dzu_u = m_ok * (mu / su_u - sol.zu_u + sol.zu_u / su_u * dU)
-        dzl_x = m_ok * (mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX)
-        dzu_x = m_ok * (mu / su_x - sol.zu_x + sol.zu_x / su_x * dX)
-        a_d = jnp.minimum(jnp.minimum(_ftb(jnp.where(act, sol.zl_u, 1.0), dzl_u, tau),
-                                      _ftb(jnp.where(act, sol.zu_u, 1.0), dzu_u, tau)),
-                          jnp.minimum(_ftb(jnp.where(act, sol.zl_x, 1.0), dzl_x, tau),
-                                      _ftb(jnp.where(act, sol.zu_x, 1.0), dzu_x, tau)))
-        # Armijo backtracking on the barrier merit function.
-        phi0 = _merit(data, c, sol.U, sol.X, E, mu, bnds)
-        dphi = jnp.sum(r * dU) + jnp.sum(q * dX)
+        with jax.named_scope("sf_ip_qp"):
+            sol, E, J = s.sol, s.E, s.J
+            sl_u, su_u, sl_x, su_x = _slacks(sol.U, sol.X, bnds, data.mask)
+            mu = sol.mu
+            w = data.task.weights
+            # Barrier QP data (primal-dual Hessian, barrier gradient); padding
+            # stages get R = 1 and no gradient, so their steps are exactly zero.
+            gu, gx = _cost_gradients(data, c, sol.U, E, J)
+            sig_u = sol.zl_u / sl_u + sol.zu_u / su_u
+            sig_x = sol.zl_x / sl_x + sol.zu_x / su_x
+            r = gu + m * (-mu / sl_u + mu / su_u)
+            q = gx + m * (-mu / sl_x + mu / su_x)
+            R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
+            Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
+            if exact:
+                # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
+                # Riccati pivots are the Schur complements of the reduced Hessian,
+                # so a non-positive pivot (non-finite step) means it is not positive
+                # definite: then the iteration takes no step and the next one
+                # uses the Gauss-Newton Hessian (always positive definite).
+                Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
+            dU, dX = qp_step(cfg, st.dt, Q, q, R, r)
+            step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+            dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
+        with jax.named_scope("sf_ip_line_search"):
+            # Fraction to boundary (primal and dual separately), active stages only.
+            tau = jnp.maximum(0.99, 1.0 - mu)
+            dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)
+            a_p = jnp.minimum(jnp.minimum(_ftb(sl_u, dUa, tau), _ftb(su_u, -dUa, tau)),
+                              jnp.minimum(_ftb(sl_x, dXa, tau), _ftb(su_x, -dXa, tau)))
+            m_ok = m * step_ok
+            dzl_u = m_ok * (mu / sl_u - sol.zl_u - sol.zl_u / sl_u * dU)
+            dzu_u = m_ok * (mu / su_u - sol.zu_u + sol.zu_u / su_u * dU)
+            dzl_x = m_ok * (mu / sl_x - sol.zl_x - sol.zl_x / sl_x * dX)
+            dzu_x = m_ok * (mu / su_x - sol.zu_x + sol.zu_x / su_x * dX)
+            a_d = jnp.minimum(jnp.minimum(_ftb(jnp.where(act, sol.zl_u, 1.0), dzl_u, tau),
+                                          _ftb(jnp.where(act, sol.zu_u, 1.0), dzu_u, tau)),
+                              jnp.minimum(_ftb(jnp.where(act, sol.zl_x, 1.0), dzl_x, tau),
+                                          _ftb(jnp.where(act, sol.zu_x, 1.0), dzu_x, tau)))
+            # Armijo backtracking on the barrier merit function.
+            phi0 = _merit(data, c, sol.U, sol.X, E, mu, bnds)
+            dphi = jnp.sum(r * dU) + jnp.sum(q * dX)
 
-        def ls_trial(a):
-            Ut, Xt = sol.U + a * dU, sol.X + a * dX
-            return _merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
+            def ls_trial(a):
+                Ut, Xt = sol.U + a * dU, sol.X + a * dX
+                return _merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, bnds)
 
-        # Near the solution the predicted decrease is below the rounding of
-        # phi (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise,
-        # so allow an increase at the level of machine precision (as IPOPT).
-        slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
+            # Near the solution the predicted decrease is below the rounding of
+            # phi (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise,
+            # so allow an increase at the level of machine precision (as IPOPT).
+            slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
 
-        def ls_cond(ls):
-            a, k, phi = ls
-            return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi + slack)
+            def ls_cond(ls):
+                a, k, phi = ls
+                return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi + slack)
 
-        def ls_body(ls):
-            a, k, _ = ls
-            a = 0.5 * a
-            return a, k + 1, ls_trial(a)
+            def ls_body(ls):
+                a, k, _ = ls
+                a = 0.5 * a
+                return a, k + 1, ls_trial(a)
 
-        alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
-        U = sol.U + alpha * dU
-        X = sol.X + alpha * dX
-        blocked = a_p < _BLOCKED  # fraction to boundary, not a failed line search
-        sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
+            alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
+        with jax.named_scope("sf_ip_update"):
+            U = sol.U + alpha * dU
+            X = sol.X + alpha * dX
+            blocked = a_p < _BLOCKED  # fraction to boundary, not a failed line search
+            sl_u, su_u, sl_x, su_x = _slacks(U, X, bnds, data.mask)
 
-        def zsafe(z, dz, s):
-            # A blocked step: each multiplier takes its own fraction-to-boundary
-            # step, so those of the bounds that blocked the primal step reach
-            # their Newton values at once instead of creeping with a_d.
-            z = z + jnp.where(blocked, _ftb_each(z, dz, tau), a_d) * dz
-            return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
+            def zsafe(z, dz, s):
+                # A blocked step: each multiplier takes its own fraction-to-boundary
+                # step, so those of the bounds that blocked the primal step reach
+                # their Newton values at once instead of creeping with a_d.
+                z = z + jnp.where(blocked, _ftb_each(z, dz, tau), a_d) * dz
+                return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
 
-        new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
-                       zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
-        En, Jn, Sn = derivatives(X)
-        # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
-        parts = _kkt_parts(st.dt, data, c, new, En, Jn, bnds)
-        for _ in range(2):
-            e_mu, _ = _kkt_error(parts, new.mu)
-            mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
-            new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
-        # A blocked step also means mu is too small for where the iterate is
-        # (a warm start far from the new optimum): raise it, at most to mu_cold.
-        new = new._replace(mu=jnp.where(blocked, jnp.maximum(new.mu, jnp.minimum(cfg.mu_cold, _MU_RAISE * mu)),
-                                        new.mu))
-        kkt, comp = _kkt_error(parts, 0.0)
-        finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
-                  & jnp.isfinite(kkt))
+            new = Solution(U, X, zsafe(sol.zl_u, dzl_u, sl_u), zsafe(sol.zu_u, dzu_u, su_u),
+                           zsafe(sol.zl_x, dzl_x, sl_x), zsafe(sol.zu_x, dzu_x, su_x), mu)
+        with jax.named_scope("sf_ip_derivatives"):
+            En, Jn, Sn = derivatives(X)
+        with jax.named_scope("sf_ip_update"):
+            # Barrier update (up to two decreases per iteration, as IPOPT's inner loop).
+            parts = _kkt_parts(st.dt, data, c, new, En, Jn, bnds)
+            for _ in range(2):
+                e_mu, _ = _kkt_error(parts, new.mu)
+                mu_dec = jnp.maximum(tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
+                new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
+            # A blocked step also means mu is too small for where the iterate is
+            # (a warm start far from the new optimum): raise it, at most to mu_cold.
+            new = new._replace(mu=jnp.where(blocked, jnp.maximum(new.mu, jnp.minimum(cfg.mu_cold, _MU_RAISE * mu)),
+                                            new.mu))
+            kkt, comp = _kkt_error(parts, 0.0)
+            finite = (jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(En)) & jnp.all(jnp.isfinite(Jn))
+                      & jnp.isfinite(kkt))
         return _IPState(new, En, Jn, Sn, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
                         (kkt <= tol) | ~finite, ~step_ok & ~s.use_gn)
 

@@ -38,6 +38,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import time
 from typing import Dict
 
@@ -86,6 +87,71 @@ def aggregate_trace(path: str, device_tag: str = "/device:") -> Dict:
         device_events=sum(c for c, _ in kernels.values()),
         device_busy_us=sum(d for _, d in kernels.values()),
     )
+
+
+# An HLO instruction with its op_name metadata, in a compiled module's text.
+_HLO_INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+) = (?:.*?metadata=\{[^}]*?op_name="([^"]*)")?')
+
+
+def _kernel_key(name: str) -> str:
+    # XLA:GPU names a fusion's kernel after the instruction with '.' -> '_'.
+    return re.sub(r"[^\w]", "_", name)
+
+
+def hlo_scopes(hlo_text: str, prefix: str = "sf_") -> Dict[str, str]:
+    """Instruction name (kernel-name spelling) -> its innermost named scope
+    starting with ``prefix`` ('' where none or no metadata), from a compiled module's text
+    (``jit(f).lower(...).compile().as_text()``).
+
+    The stages of a sweep step are labelled with ``jax.named_scope("sf_...")``
+    (jaxsf.simulation.loop_step, jaxsf.solver.solve); a fusion carries the
+    op_name of its root, so a fusion of ops of two stages counts to one.
+    """
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _HLO_INSTR.match(line)
+        if m:
+            tags = [c for c in (m.group(2) or "").split("/") if c.startswith(prefix)]
+            out[_kernel_key(m.group(1))] = tags[-1] if tags else ""
+    return out
+
+
+def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/device:") -> Dict[str, list]:
+    """Sum a trace's complete events by named scope: {scope: [events, us]}.
+
+    An event is matched to an instruction by its ``hlo_op`` argument, else
+    (device events only) by its name.  Device events are counted where the
+    trace has any, otherwise (a CPU backend) every event with an ``hlo_op``.
+    Scope '' is an instruction outside every sf_ scope, '(unmatched)' an
+    event matching no instruction of the module (a library kernel whose
+    event names no ``hlo_op``, another module).
+    """
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pname = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {pid for pid, n in pname.items() if device_tag in n}
+    has_dev = any(e.get("ph") == "X" and e.get("pid") in dev for e in events)
+    acc: Dict[str, list] = {}
+    for e in events:
+        if e.get("ph") != "X":
+            continue
+        op = (e.get("args") or {}).get("hlo_op")
+        if has_dev:
+            if e.get("pid") not in dev:
+                continue
+            key = op or e["name"]
+        elif op:
+            key = op
+        else:
+            continue
+        scope = scopes.get(_kernel_key(key), "(unmatched)")
+        a = acc.setdefault(scope, [0, 0.0])
+        a[0] += 1
+        a[1] += float(e.get("dur", 0.0))
+    return acc
 
 
 def _median_ms(f, *args, repeats: int = 10) -> float:
@@ -203,6 +269,9 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
     import jax
 
     runs, s, adv = _group_program(model, kkt, steps, 2 * steps, num_warps)
+    # One compiled executable, run and read: its text maps kernels to stages.
+    adv = adv.lower((runs,), s).compile()
+    scopes = hlo_scopes(adv.as_text())
     s, _ = jax.block_until_ready(adv((runs,), s))
     d = os.path.join(out, f"trace_{model}_{kkt}")
     t0 = time.perf_counter()
@@ -221,6 +290,10 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
         print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
     for name, c, us in agg["kernels"][:top]:
         print(f"trace kernel {us / 1e3:8.2f} ms {c:7d}x {name[:90]}")
+    by_scope = aggregate_scopes(files[-1], scopes)
+    for scope, (c, us) in sorted(by_scope.items(), key=lambda kv: -kv[1][1]):
+        print(f"trace scope {scope or '(no sf_ scope)':20s} {us / 1e3:9.2f} ms {c:8d} events"
+              f" {c / max(mx, 1):7.1f} per iteration", flush=True)
 
 
 def main(argv=None):

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from sims.profile_gpu import aggregate_trace
+from sims.profile_gpu import aggregate_scopes, aggregate_trace, hlo_scopes
 
 
 def _write(path, events):
@@ -51,3 +51,57 @@ def test_aggregate_trace_reads_a_real_jax_trace(tmp_path):
     agg = aggregate_trace(files[0], device_tag="/host:")
     assert agg["device_events"] > 0 and agg["device_busy_us"] > 0.0
     assert sum(c for _, _, c, _ in agg["threads"]) >= agg["device_events"]
+
+
+def test_hlo_scopes_reads_the_innermost_sf_scope():
+    text = "\n".join([
+        '  %fusion.3 = f64[4]{0} fusion(%p), kind=kLoop, calls=%fc, metadata={op_name="jit(f)/sf_mpc/while/body/'
+        'sf_ip_qp/mul" stack_frame_id=2}',
+        '  ROOT %custom-call.1 = f64[4]{0} custom-call(%a), metadata={op_name="jit(f)/sf_sensor/cholesky"}',
+        '  %copy.7 = f64[4]{0} copy(%fusion.3)',
+        '  %add.2 = f64[4]{0} add(%a, %b), metadata={op_name="jit(f)/add"}',
+    ])
+    assert hlo_scopes(text) == {"fusion_3": "sf_ip_qp", "custom_call_1": "sf_sensor", "copy_7": "", "add_2": ""}
+
+
+def test_aggregate_scopes_matches_device_events_by_hlo_op_then_name(tmp_path):
+    meta = [dict(ph="M", name="process_name", pid=1, args=dict(name="/device:GPU:0")),
+            dict(ph="M", name="process_name", pid=2, args=dict(name="/host:CPU"))]
+    ev = [dict(ph="X", pid=1, tid=1, name="batch_trsm_left_kernel<double>", ts=0, dur=4.0,
+               args=dict(hlo_op="custom-call.1")),
+          dict(ph="X", pid=1, tid=1, name="fusion_3", ts=5, dur=2.0),
+          dict(ph="X", pid=1, tid=1, name="fusion_3", ts=8, dur=1.0),
+          dict(ph="X", pid=1, tid=1, name="memcpy", ts=9, dur=0.5),
+          dict(ph="X", pid=2, tid=1, name="fusion_3", ts=0, dur=100.0, args=dict(hlo_op="fusion.3"))]
+    p = tmp_path / "t.trace.json.gz"
+    _write(str(p), meta + ev)
+    got = aggregate_scopes(str(p), {"fusion_3": "sf_ip_qp", "custom_call_1": "sf_sensor"})
+    # The host event is not counted where the trace has device events.
+    assert got == {"sf_sensor": [1, 4.0], "sf_ip_qp": [2, 3.0], "(unmatched)": [1, 0.5]}
+
+
+def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
+    import glob
+
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        with jax.named_scope("sf_a"):
+            y = jnp.sin(x) @ x
+        with jax.named_scope("sf_b"):
+            z = jax.lax.fori_loop(0, 3, lambda i, z: jnp.exp(-z) @ x, y)
+        return z.sum()
+
+    c = jax.jit(f).lower(jnp.ones((32, 32))).compile()
+    scopes = hlo_scopes(c.as_text())
+    assert {"sf_a", "sf_b"} <= set(scopes.values())
+    x = jnp.ones((32, 32))
+    c(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        for _ in range(3):
+            c(x).block_until_ready()
+    files = glob.glob(str(tmp_path / "**" / "*.trace.json.gz"), recursive=True)
+    got = aggregate_scopes(files[0], scopes)
+    assert got["sf_a"][0] >= 3 and got["sf_b"][0] >= 3 * 3  # each call runs sf_b's loop body 3 times
+    assert got.get("(unmatched)", [0])[0] == 0
