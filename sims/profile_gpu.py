@@ -20,7 +20,12 @@ Parts (several may be given; each prints lines tagged with its name):
   program; device kernel time summed by kernel name (:func:`aggregate_trace`)
   against the wall time, i.e. whether the step is bound by kernel time or by
   the host (launches, loop predicates).  The profiler's own overhead inflates
-  the wall time, not the kernel times.
+  the wall time, not the kernel times.  The same events summed by pipeline
+  stage (:func:`aggregate_scopes`): the ``jax.named_scope("sf_...")`` labels
+  of jaxsf.simulation.loop_step (sensor, estimate, mpc, plant) and, inside
+  the interior-point iteration of jaxsf.solver.solve, ip_qp (QP data and
+  step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
+  events and events per iteration (launches are what a GPU step pays for).
 
 Measured on one H100 (docs/results/h100_session6/profile.txt): device busy
 255.7 ms in 5 RBFN steps (90 runs, N = 50, condensed), about what a step
