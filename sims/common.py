@@ -24,18 +24,25 @@ def add_solver_options(p) -> None:
     p.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
                    help="barrier-QP linear solver: riccati (CPU), condensed (dense Cholesky, GPU), fused "
                         "(Riccati recursion as one Pallas kernel per problem, GPU); "
-                        "auto: condensed on a GPU, riccati otherwise")
+                        "auto: fused on an NVIDIA GPU, condensed on another GPU, riccati otherwise")
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
 
 
 def kkt_solver(name: str) -> str:
-    """Resolve "auto" for the default JAX backend."""
+    """Resolve "auto" for the default JAX backend: "fused" on an NVIDIA GPU
+    (one NVIDIA H200, the sweep's one program, session 9: 68.0 s computed
+    from an empty cache, 56.0 s warm, against 82.9 / 105.4 s and 74.0 s with
+    "condensed" on that card in session 7; docs/results/h200_session9),
+    "condensed" on another GPU (the Triton kernel is untested there),
+    "riccati" otherwise."""
     if name != "auto":
         return name
     import jax
 
-    return "condensed" if jax.default_backend() == "gpu" else "riccati"
+    if jax.default_backend() != "gpu":
+        return "riccati"
+    return "fused" if "nvidia" in jax.devices()[0].device_kind.lower() else "condensed"
 
 
 def apply_solver_options(cfg, args):

@@ -20,11 +20,13 @@ with the MLIR emitters (226.2 s with a warm cache); 727 s with one program per
 (model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
 steps) for one process vmapping each model's 90 padded runs.  GPU: one
 process, one vmapped program of all 270 runs (``--strategy pad --lanes 0
---mixed on``), condensed QP solves (``--kkt-solver condensed``); one NVIDIA
-H200, empty cache: 82.9 s and 105.4 s (two runs), warm cache 74.0 s; one
-program per model (``--mixed off``) 142.5 s on the same card (one H100,
-session 5: 144.3 s; three worker processes sharing the GPU: 158.1 s, so the
-default stays one process).
+--mixed on``), the fused Riccati kernel for the QP solves (``--kkt-solver
+fused``, the "auto" choice on an NVIDIA GPU); one NVIDIA H200, empty cache:
+74.7 s (68.0 s computed), warm cache 62.0 s (56.0 s computed); with
+``--kkt-solver condensed`` on that card (session 7) 82.9 s and 105.4 s
+computed (two runs), warm 74.0 s; one program per model (``--mixed off``)
+142.5 s (one H100, session 5: 144.3 s; three worker processes sharing the
+GPU: 158.1 s, so the default stays one process).
 """
 from __future__ import annotations
 

@@ -105,3 +105,4 @@ def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
     got = aggregate_scopes(files[0], scopes)
     assert got["sf_a"][0] >= 3 and got["sf_b"][0] >= 3 * 3  # each call runs sf_b's loop body 3 times
     assert got.get("(unmatched)", [0])[0] == 0
+

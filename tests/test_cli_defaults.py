@@ -1,0 +1,17 @@
+"""The CLI's backend-dependent defaults (sims.common): which KKT solver "auto" picks."""
+import pytest
+
+
+@pytest.mark.parametrize("backend, kind, want", [("cpu", "cpu", "riccati"), ("gpu", "NVIDIA H100 80GB HBM3", "fused"),
+                                                  ("gpu", "AMD Instinct MI300X", "condensed")])
+def test_auto_kkt_solver_follows_the_backend(monkeypatch, backend, kind, want):
+    import types
+
+    import jax
+
+    from sims.common import kkt_solver
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(jax, "devices", lambda *a: [types.SimpleNamespace(device_kind=kind)])
+    assert kkt_solver("auto") == want
+    assert kkt_solver("condensed") == "condensed"  # an explicit choice is kept
