@@ -10,6 +10,19 @@ import pytest
 from sims.profile_gpu import aggregate_scopes, aggregate_trace, hlo_scopes
 
 
+def _trace3(f, x, folder):
+    """Trace three calls of f(x) (after a warm-up); the perfetto files written."""
+    import glob
+
+    import jax
+
+    f(x).block_until_ready()
+    with jax.profiler.trace(str(folder), create_perfetto_trace=True):
+        for _ in range(3):
+            f(x).block_until_ready()
+    return glob.glob(str(folder / "**" / "*.trace.json.gz"), recursive=True)
+
+
 def _write(path, events):
     with gzip.open(path, "wt") as f:
         json.dump({"traceEvents": events}, f)
@@ -35,18 +48,10 @@ def test_aggregate_trace_sums_by_kernel_and_thread(tmp_path):
 
 
 def test_aggregate_trace_reads_a_real_jax_trace(tmp_path):
-    import glob
-
     import jax
     import jax.numpy as jnp
 
-    f = jax.jit(lambda x: jnp.sin(x) @ x)
-    x = jnp.ones((64, 64))
-    f(x).block_until_ready()
-    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
-        for _ in range(3):
-            f(x).block_until_ready()
-    files = glob.glob(str(tmp_path / "**" / "*.trace.json.gz"), recursive=True)
+    files = _trace3(jax.jit(lambda x: jnp.sin(x) @ x), jnp.ones((64, 64)), tmp_path)
     assert files, "jax.profiler wrote no perfetto trace"
     agg = aggregate_trace(files[0], device_tag="/host:")
     assert agg["device_events"] > 0 and agg["device_busy_us"] > 0.0
@@ -81,8 +86,6 @@ def test_aggregate_scopes_matches_device_events_by_hlo_op_then_name(tmp_path):
 
 
 def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
-    import glob
-
     import jax
     import jax.numpy as jnp
 
@@ -96,13 +99,7 @@ def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
     c = jax.jit(f).lower(jnp.ones((32, 32))).compile()
     scopes = hlo_scopes(c.as_text())
     assert {"sf_a", "sf_b"} <= set(scopes.values())
-    x = jnp.ones((32, 32))
-    c(x).block_until_ready()
-    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
-        for _ in range(3):
-            c(x).block_until_ready()
-    files = glob.glob(str(tmp_path / "**" / "*.trace.json.gz"), recursive=True)
-    got = aggregate_scopes(files[0], scopes)
+    got = aggregate_scopes(_trace3(c, jnp.ones((32, 32)), tmp_path)[0], scopes)
     assert got["sf_a"][0] >= 3 and got["sf_b"][0] >= 3 * 3  # each call runs sf_b's loop body 3 times
     assert got.get("(unmatched)", [0])[0] == 0
 
