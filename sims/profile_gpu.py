@@ -1,6 +1,6 @@
 """Where a sweep step's time goes on an accelerator (or a CPU).
 
-``python -m sims.profile_gpu PART [--kkt-solver K] [--models M ...] [--out DIR]``
+``python -m sims.profile_gpu PART [--kkt-solver K] [--models M ...] [--lanes L] [--seeds S ...] [--out DIR]``
 
 Parts (several may be given; each prints lines tagged with its name):
 
@@ -25,7 +25,14 @@ Parts (several may be given; each prints lines tagged with its name):
   of jaxsf.simulation.loop_step (sensor, estimate, mpc, plant) and, inside
   the interior-point iteration of jaxsf.solver.solve, ip_qp (QP data and
   step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
-  events and events per iteration (launches are what a GPU step pays for).
+  events and events per iteration (launches are what a GPU step pays for);
+  leaf events only, so a CPU trace's control-flow thunks are not counted
+  twice.  ``--lanes 1`` profiles the CPU sweep's run-by-run form (its trace
+  holds every run's events: limit it with ``--seeds``).  Measured on the
+  2-core CPU (``trace --models rbfn --kkt-solver riccati --lanes 1 --seeds
+  0``, 9 runs, 5 steps, 630 iterations): sf_ip_qp 224.6 ms in 573 events
+  per iteration (the Riccati scans' per-stage thunks), derivatives 26.9 ms,
+  line search 21.8 ms, estimate 15.7 ms, update 10.2 ms, sensor 7.1 ms.
 
 Measured on one H100 (docs/results/h100_session6/profile.txt): device busy
 255.7 ms in 5 RBFN steps (90 runs, N = 50, condensed), about what a step
@@ -48,6 +55,8 @@ import time
 from typing import Dict
 
 import numpy as np
+
+from sims.common import KKT_CHOICES, kkt_solver
 
 PARTS = ("micro", "fused", "loop", "trace")
 
@@ -127,6 +136,8 @@ def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/devi
     An event is matched to an instruction by its ``hlo_op`` argument, else
     (device events only) by its name.  Device events are counted where the
     trace has any, otherwise (a CPU backend) every event with an ``hlo_op``.
+    Only leaf events count (an event spanning the next one on its thread, a
+    CPU control-flow thunk, is its children's sum).
     Scope '' is an instruction outside every sf_ scope, '(unmatched)' an
     event matching no instruction of the module (a library kernel whose
     event names no ``hlo_op``, another module).
@@ -139,7 +150,8 @@ def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/devi
              if e.get("ph") == "M" and e.get("name") == "process_name"}
     dev = {pid for pid, n in pname.items() if device_tag in n}
     has_dev = any(e.get("ph") == "X" and e.get("pid") in dev for e in events)
-    acc: Dict[str, list] = {}
+    # The events that count, with the instruction they match.
+    picked: Dict[tuple, list] = {}
     for e in events:
         if e.get("ph") != "X":
             continue
@@ -152,10 +164,20 @@ def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/devi
             key = op
         else:
             continue
-        scope = scopes.get(_kernel_key(key), "(unmatched)")
-        a = acc.setdefault(scope, [0, 0.0])
-        a[0] += 1
-        a[1] += float(e.get("dur", 0.0))
+        picked.setdefault((e.get("pid"), e.get("tid")), []).append((e, key))
+    acc: Dict[str, list] = {}
+    for evs in picked.values():
+        # Only leaves: on a CPU a control-flow thunk's event (while, the
+        # lax.map of runs) spans its body's events on the same thread.
+        evs.sort(key=lambda ek: (float(ek[0].get("ts", 0.0)), -float(ek[0].get("dur", 0.0))))
+        for i, (e, key) in enumerate(evs):
+            end = float(e.get("ts", 0.0)) + float(e.get("dur", 0.0))
+            if i + 1 < len(evs) and float(evs[i + 1][0].get("ts", 0.0)) < end:
+                continue
+            scope = scopes.get(_kernel_key(key), "(unmatched)")
+            a = acc.setdefault(scope, [0, 0.0])
+            a[0] += 1
+            a[1] += float(e.get("dur", 0.0))
     return acc
 
 
@@ -238,7 +260,8 @@ def fused(batch: int = 270, N: int = 50):
     print(f"micro fused best_warps {best[1]}", flush=True)
 
 
-def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int = 2):
+def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int = 2, lanes: int = 0,
+                   seeds=None):
     from jaxsf import config
     from jaxsf import sweep as sw
 
@@ -247,16 +270,19 @@ def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int 
                        sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
-    g = sw.plan(config.SweepConfig(models=models), cfg, "pad", mixed=model == "mixed")[0]
+    sweep = config.SweepConfig(models=models)
+    if seeds is not None:
+        sweep = config.SweepConfig(seeds=tuple(seeds), models=models)
+    g = sw.plan(sweep, cfg, "pad", mixed=model == "mixed")[0]
     runs = sw.build_runs(g, cfg)
-    return runs, sw.make_init((g,), 0)((runs,)), sw.make_advance((g,), chunk, 0)
+    return runs, sw.make_init((g,), lanes)((runs,)), sw.make_advance((g,), chunk, lanes)
 
 
-def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2):
+def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2, lanes: int = 0, seeds=None):
     import jax
 
     for model in models:
-        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk, num_warps)
+        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk, num_warps, lanes, seeds)
         t0 = time.perf_counter()
         s, _ = jax.block_until_ready(adv((runs,), s))
         t_first = time.perf_counter() - t0
@@ -270,10 +296,11 @@ def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2):
               flush=True)
 
 
-def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_warps: int = 2):
+def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_warps: int = 2, lanes: int = 0,
+          seeds=None):
     import jax
 
-    runs, s, adv = _group_program(model, kkt, steps, 2 * steps, num_warps)
+    runs, s, adv = _group_program(model, kkt, steps, 2 * steps, num_warps, lanes, seeds)
     # One compiled executable, run and read: its text maps kernels to stages.
     adv = adv.lower((runs,), s).compile()
     scopes = hlo_scopes(adv.as_text())
@@ -288,8 +315,11 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
         print(f"trace: no perfetto trace written under {d}")
         return
     agg = aggregate_trace(files[-1])
-    mx = int(np.asarray(logs[0].mpc_iterations).max(axis=0).sum())
-    print(f"trace {model} {kkt}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations (largest per step)"
+    # Vmapped (lanes 0) every run does the batch's largest count; run by run, each its own.
+    it = np.asarray(logs[0].mpc_iterations)
+    mx = int(it.max(axis=0).sum() if lanes == 0 else it.sum())
+    print(f"trace {model} {kkt}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations"
+          f" ({'largest per step' if lanes == 0 else 'all runs'})"
           f" {mx}; device events {agg['device_events']}, device busy {agg['device_busy_us'] / 1e3:.1f} ms")
     for p, t, c, us in agg["threads"][:6]:
         print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
@@ -304,15 +334,22 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
-    ap.add_argument("--kkt-solver", default="condensed", choices=("condensed", "riccati", "fused"))
+    ap.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
+                    help="QP linear solver of the loop/trace program; auto as the sweep's (sims.common.kkt_solver)")
     ap.add_argument("--models", nargs="+", default=["ground_truth", "quadratic", "rbfn"],
                     help="models of the loop/trace parts; 'mixed' = the sweep's one program of all models")
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
+    ap.add_argument("--lanes", type=int, default=0,
+                    help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
+                         "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, help="surface seeds of the program (default 0..9)")
     args = ap.parse_args(argv)
     import jax
 
     import jaxsf  # noqa: F401  (float64)
+
+    args.kkt_solver = kkt_solver(args.kkt_solver)
 
     print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
     for part in args.parts:
@@ -321,9 +358,10 @@ def main(argv=None):
         elif part == "fused":
             fused()
         elif part == "loop":
-            loop(args.models, args.kkt_solver, num_warps=args.num_warps)
+            loop(args.models, args.kkt_solver, num_warps=args.num_warps, lanes=args.lanes, seeds=args.seeds)
         else:
-            trace(args.models[0], args.kkt_solver, args.out, num_warps=args.num_warps)
+            trace(args.models[0], args.kkt_solver, args.out, num_warps=args.num_warps, lanes=args.lanes,
+                  seeds=args.seeds)
 
 
 if __name__ == "__main__":

@@ -77,12 +77,16 @@ def test_aggregate_scopes_matches_device_events_by_hlo_op_then_name(tmp_path):
           dict(ph="X", pid=1, tid=1, name="fusion_3", ts=5, dur=2.0),
           dict(ph="X", pid=1, tid=1, name="fusion_3", ts=8, dur=1.0),
           dict(ph="X", pid=1, tid=1, name="memcpy", ts=9, dur=0.5),
-          dict(ph="X", pid=2, tid=1, name="fusion_3", ts=0, dur=100.0, args=dict(hlo_op="fusion.3"))]
+          dict(ph="X", pid=2, tid=1, name="fusion_3", ts=0, dur=100.0, args=dict(hlo_op="fusion.3")),
+          # A control-flow event spanning two others on its thread: only its children count.
+          dict(ph="X", pid=1, tid=2, name="while_1", ts=20, dur=10.0),
+          dict(ph="X", pid=1, tid=2, name="fusion_3", ts=21, dur=2.0),
+          dict(ph="X", pid=1, tid=2, name="fusion_3", ts=24, dur=3.0)]
     p = tmp_path / "t.trace.json.gz"
     _write(str(p), meta + ev)
-    got = aggregate_scopes(str(p), {"fusion_3": "sf_ip_qp", "custom_call_1": "sf_sensor"})
+    got = aggregate_scopes(str(p), {"fusion_3": "sf_ip_qp", "custom_call_1": "sf_sensor", "while_1": "sf_mpc"})
     # The host event is not counted where the trace has device events.
-    assert got == {"sf_sensor": [1, 4.0], "sf_ip_qp": [2, 3.0], "(unmatched)": [1, 0.5]}
+    assert got == {"sf_sensor": [1, 4.0], "sf_ip_qp": [4, 8.0], "(unmatched)": [1, 0.5]}
 
 
 def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
@@ -103,3 +107,16 @@ def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
     assert got["sf_a"][0] >= 3 and got["sf_b"][0] >= 3 * 3  # each call runs sf_b's loop body 3 times
     assert got.get("(unmatched)", [0])[0] == 0
 
+
+
+@pytest.mark.slow
+def test_trace_part_prints_every_stage_of_the_run_by_run_program(tmp_path, capsys):
+    from sims.profile_gpu import main
+
+    main(["trace", "--models", "quadratic", "--kkt-solver", "riccati", "--lanes", "1", "--seeds", "0",
+          "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    scopes = {line.split()[2] for line in out.splitlines() if line.startswith("trace scope")}
+    assert {"sf_sensor", "sf_estimate", "sf_mpc", "sf_plant", "sf_ip_qp", "sf_ip_line_search",
+            "sf_ip_derivatives", "sf_ip_update"} <= scopes
+    assert "iterations (all runs)" in out
