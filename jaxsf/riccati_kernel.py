@@ -15,7 +15,11 @@ substitution) is *one* Triton program: its 12 x 12 matrices live in
 registers, the stages loop inside the kernel, and the only memory traffic
 is reading the stage data once and writing the gains and the step.  Under
 ``vmap`` the batch becomes the kernel's grid, one program per problem, so a
-batched QP step is a single launch.
+batched QP step is a single launch.  Measured on one H200 (jax 0.11.2,
+docs/results/h200_session9): 0.83 ms per batched step (270 problems,
+N = 50, 2 warps; 0.89 / 1.16 / 1.85 ms for 1 / 4 / 8), equal to
+``riccati_solve`` to 2.5e-16 relative; the 270-run sweep with it 74.7 s
+from an empty cache against 107-128 s with "condensed" on that card type.
 
 Layout: Triton blocks have power-of-two shapes, so the state is padded from
 12 to 16 and the input from 6 to 8 (zero dynamics, unit input weight: the
