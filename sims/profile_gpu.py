@@ -61,26 +61,37 @@ from sims.common import KKT_CHOICES, kkt_solver
 PARTS = ("micro", "fused", "loop", "trace")
 
 
-def aggregate_trace(path: str, device_tag: str = "/device:") -> Dict:
-    """Sum the complete ("X") events of a Chrome/Perfetto trace JSON (``.gz``
-    or plain) by process/thread and, for processes whose name contains
-    ``device_tag``, by event name.
-
-    Returns {"threads": [(process, thread, events, busy_us)], "kernels":
-    [(name, count, total_us)] (largest first), "device_events": int,
-    "device_busy_us": float}.  Busy time is the sum of durations (kernels on
-    one stream do not overlap, so on one stream it is the busy time).
-    """
+def read_trace(path: str) -> list:
+    """The events of a Chrome/Perfetto trace JSON (``.gz`` or plain)."""
     opener = gzip.open if path.endswith(".gz") else open
     with opener(path, "rt") as f:
         data = json.load(f)
-    events = data["traceEvents"] if isinstance(data, dict) else data
+    return data["traceEvents"] if isinstance(data, dict) else data
+
+
+def _names(events):
+    """({pid: process name}, {(pid, tid): thread name}) of a trace's metadata events."""
     pname, tname = {}, {}
     for e in events:
         if e.get("ph") == "M" and e.get("name") == "process_name":
             pname[e["pid"]] = e["args"]["name"]
         elif e.get("ph") == "M" and e.get("name") == "thread_name":
             tname[(e["pid"], e["tid"])] = e["args"]["name"]
+    return pname, tname
+
+
+def aggregate_trace(trace, device_tag: str = "/device:") -> Dict:
+    """Sum the complete ("X") events of a trace (a path, or the events of
+    :func:`read_trace`) by process/thread and, for processes whose name
+    contains ``device_tag``, by event name.
+
+    Returns {"threads": [(process, thread, events, busy_us)], "kernels":
+    [(name, count, total_us)] (largest first), "device_events": int,
+    "device_busy_us": float}.  Busy time is the sum of durations (kernels on
+    one stream do not overlap, so on one stream it is the busy time).
+    """
+    events = read_trace(trace) if isinstance(trace, str) else trace
+    pname, tname = _names(events)
     threads, kernels = {}, {}
     for e in events:
         if e.get("ph") != "X":
@@ -130,8 +141,9 @@ def hlo_scopes(hlo_text: str, prefix: str = "sf_") -> Dict[str, str]:
     return out
 
 
-def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/device:") -> Dict[str, list]:
-    """Sum a trace's complete events by named scope: {scope: [events, us]}.
+def aggregate_scopes(trace, scopes: Dict[str, str], device_tag: str = "/device:") -> Dict[str, list]:
+    """Sum a trace's (a path, or the events of :func:`read_trace`) complete
+    events by named scope: {scope: [events, us]}.
 
     An event is matched to an instruction by its ``hlo_op`` argument, else
     (device events only) by its name.  Device events are counted where the
@@ -142,12 +154,8 @@ def aggregate_scopes(path: str, scopes: Dict[str, str], device_tag: str = "/devi
     event matching no instruction of the module (a library kernel whose
     event names no ``hlo_op``, another module).
     """
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt") as f:
-        data = json.load(f)
-    events = data["traceEvents"] if isinstance(data, dict) else data
-    pname = {e["pid"]: e["args"]["name"] for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    events = read_trace(trace) if isinstance(trace, str) else trace
+    pname, _ = _names(events)
     dev = {pid for pid, n in pname.items() if device_tag in n}
     has_dev = any(e.get("ph") == "X" and e.get("pid") in dev for e in events)
     # The events that count, with the instruction they match.
@@ -314,7 +322,8 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
     if not files:
         print(f"trace: no perfetto trace written under {d}")
         return
-    agg = aggregate_trace(files[-1])
+    events = read_trace(files[-1])  # read once, summed twice
+    agg = aggregate_trace(events)
     # Vmapped (lanes 0) every run does the batch's largest count; run by run, each its own.
     it = np.asarray(logs[0].mpc_iterations)
     mx = int(it.max(axis=0).sum() if lanes == 0 else it.sum())
@@ -325,7 +334,7 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
         print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
     for name, c, us in agg["kernels"][:top]:
         print(f"trace kernel {us / 1e3:8.2f} ms {c:7d}x {name[:90]}")
-    by_scope = aggregate_scopes(files[-1], scopes)
+    by_scope = aggregate_scopes(events, scopes)
     for scope, (c, us) in sorted(by_scope.items(), key=lambda kv: -kv[1][1]):
         print(f"trace scope {scope or '(no sf_ scope)':20s} {us / 1e3:9.2f} ms {c:8d} events"
               f" {c / max(mx, 1):7.1f} per iteration", flush=True)
