@@ -212,6 +212,13 @@ class MPCConfig:
     kkt_solver: str = "riccati"
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2
+    # Armijo trials evaluated side by side per line-search loop iteration
+    # (speed only: the step taken is the same, the first of a_p 2^-k,
+    # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
+    # sequential backtracking (least work: the CPU's choice); a GPU pays per
+    # kernel launch and per loop iteration, so evaluating several trials in
+    # one pass is cheaper there (max_ls: all in one pass).
+    ls_batch: int = 1
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
@@ -226,6 +233,7 @@ class MPCConfig:
         _positive("obj_scale", self.obj_scale, upper=1e12)
         _int_in("max_iter", self.max_iter, 1, 100000)
         _int_in("max_ls", self.max_ls, 1, 60)
+        _int_in("ls_batch", self.ls_batch, 1, self.max_ls)
         _positive("mu_init", self.mu_init, upper=1e3)
         _positive("mu_cold", self.mu_cold, upper=1e3)
         if not isinstance(self.hessian, str) or self.hessian not in ("gauss_newton", "exact"):

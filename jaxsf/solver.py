@@ -412,6 +412,37 @@ def _ftb(s, ds, tau):
     return jnp.min(_ftb_each(s, ds, tau))
 
 
+def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
+    """Armijo backtracking on the merit function: (alpha, k).
+
+    alpha = a_p 2^-k for the first k in 0..max_ls - 1 with
+    trial(alpha) <= phi0 + 1e-4 alpha dphi + slack, else k = max_ls (the
+    step is taken anyway: the fraction-to-boundary rule keeps it interior).
+    ``width`` (static) trials are evaluated side by side per loop iteration
+    (vmapped), so the result does not depend on it; a power-of-two scale
+    makes alpha exact.  ``skip``: a problem whose step is discarded (it has
+    finished and is in the loop only for its batch) evaluates no trial.
+    """
+    scale = jnp.asarray([0.5 ** k for k in range(max_ls + width)])
+    offsets = jnp.arange(width)
+
+    def cond(ls):
+        b, k, found = ls
+        return ~found & (b < max_ls)
+
+    def body(ls):
+        b, _, _ = ls
+        ks = b + offsets
+        a = a_p * scale[ks]
+        phi = jax.vmap(trial)(a)
+        ok = (phi <= phi0 + _ARMIJO * a * dphi + slack) & (ks < max_ls)
+        return b + width, b + jnp.argmax(ok), jnp.any(ok)
+
+    _, k, found = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
+    k = jnp.where(found & ~skip, k, max_ls)
+    return a_p * scale[k], k
+
+
 # --------------------------------------------------------------------------
 # The solver
 # --------------------------------------------------------------------------
@@ -525,17 +556,8 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             # phi (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise,
             # so allow an increase at the level of machine precision (as IPOPT).
             slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
-
-            def ls_cond(ls):
-                a, k, phi = ls
-                return (k < cfg.max_ls) & ~(phi <= phi0 + _ARMIJO * a * dphi + slack)
-
-            def ls_body(ls):
-                a, k, _ = ls
-                a = 0.5 * a
-                return a, k + 1, ls_trial(a)
-
-            alpha, nbt, _ = jax.lax.while_loop(ls_cond, ls_body, (a_p, jnp.asarray(0), ls_trial(a_p)))
+            alpha, nbt = _backtrack(ls_trial, a_p, phi0, dphi, slack, cfg.max_ls, cfg.ls_batch,
+                                    s.done | (s.it >= cfg.max_iter))
         with jax.named_scope("sf_ip_update"):
             U = sol.U + alpha * dU
             X = sol.X + alpha * dX

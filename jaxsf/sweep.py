@@ -52,6 +52,7 @@ import functools
 import hashlib
 import json
 import os
+import re
 import tempfile
 from typing import Dict, List, NamedTuple, Sequence, Tuple
 
@@ -308,9 +309,19 @@ def atomic_write_json(path: str, obj) -> None:
     atomic_write_bytes(path, json.dumps(obj, indent=1, sort_keys=True).encode())
 
 
+# MPCConfig fields that change the speed and not one bit of a result (tests/
+# test_solver.py checks it): left out of the fingerprint, so a sweep resumed
+# with another setting recomputes nothing (and fingerprints of sweeps from
+# before the field existed still match).
+_SPEED_ONLY = ("ls_batch",)
+
+
 def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> str:
     """Hash of everything that determines a run's result (the run key aside)."""
-    return hashlib.sha256((repr(cfg) + plant + extra).encode()).hexdigest()[:16]
+    text = repr(cfg)
+    for f in _SPEED_ONLY:
+        text = re.sub(rf", {f}=[^,)]*", "", text)
+    return hashlib.sha256((text + plant + extra).encode()).hexdigest()[:16]
 
 
 SUMMARY_FIELDS = ("J", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",

@@ -56,7 +56,7 @@ from typing import Dict
 
 import numpy as np
 
-from sims.common import KKT_CHOICES, kkt_solver
+from sims.common import KKT_CHOICES, kkt_solver, ls_batch
 
 PARTS = ("micro", "fused", "loop", "trace")
 
@@ -148,8 +148,10 @@ def aggregate_scopes(trace, scopes: Dict[str, str], device_tag: str = "/device:"
     An event is matched to an instruction by its ``hlo_op`` argument, else
     (device events only) by its name.  Device events are counted where the
     trace has any, otherwise (a CPU backend) every event with an ``hlo_op``.
-    Only leaf events count (an event spanning the next one on its thread, a
-    CPU control-flow thunk, is its children's sum).
+    On a CPU only leaf events count (an event spanning the next one on its
+    thread, a control-flow thunk, is its children's sum); a GPU's kernel
+    events do not nest, but they may overlap (kernels of a command buffer
+    run concurrently), so all count there.
     Scope '' is an instruction outside every sf_ scope, '(unmatched)' an
     event matching no instruction of the module (a library kernel whose
     event names no ``hlo_op``, another module).
@@ -180,7 +182,7 @@ def aggregate_scopes(trace, scopes: Dict[str, str], device_tag: str = "/device:"
         evs.sort(key=lambda ek: (float(ek[0].get("ts", 0.0)), -float(ek[0].get("dur", 0.0))))
         for i, (e, key) in enumerate(evs):
             end = float(e.get("ts", 0.0)) + float(e.get("dur", 0.0))
-            if i + 1 < len(evs) and float(evs[i + 1][0].get("ts", 0.0)) < end:
+            if not has_dev and i + 1 < len(evs) and float(evs[i + 1][0].get("ts", 0.0)) < end:
                 continue
             scope = scopes.get(_kernel_key(key), "(unmatched)")
             a = acc.setdefault(scope, [0, 0.0])
@@ -268,13 +270,12 @@ def fused(batch: int = 270, N: int = 50):
     print(f"micro fused best_warps {best[1]}", flush=True)
 
 
-def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int = 2, lanes: int = 0,
-                   seeds=None):
+def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0, seeds=None):
     from jaxsf import config
     from jaxsf import sweep as sw
 
     cfg0 = config.default_config()
-    cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, kkt_solver=kkt, num_warps=num_warps),
+    cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, **mpc),
                        sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
@@ -286,11 +287,16 @@ def _group_program(model: str, kkt: str, chunk: int, steps: int, num_warps: int 
     return runs, sw.make_init((g,), lanes)((runs,)), sw.make_advance((g,), chunk, lanes)
 
 
-def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2, lanes: int = 0, seeds=None):
+def _label(mpc: Dict) -> str:
+    return f"{mpc['kkt_solver']} ls{mpc.get('ls_batch', 1)}"
+
+
+def loop(models, mpc: Dict, chunk: int = 25, lanes: int = 0, seeds=None):
+    """``mpc``: MPCConfig fields (kkt_solver, num_warps, ls_batch)."""
     import jax
 
     for model in models:
-        runs, s, adv = _group_program(model, kkt, chunk, 2 * chunk, num_warps, lanes, seeds)
+        runs, s, adv = _group_program(model, mpc, chunk, 2 * chunk, lanes, seeds)
         t0 = time.perf_counter()
         s, _ = jax.block_until_ready(adv((runs,), s))
         t_first = time.perf_counter() - t0
@@ -299,21 +305,20 @@ def loop(models, kkt: str, chunk: int = 25, num_warps: int = 2, lanes: int = 0, 
         t = time.perf_counter() - t0
         it = np.asarray(logs[0].mpc_iterations)  # (runs, steps)
         mx = it.max(axis=0).sum()
-        print(f"loop {kkt} {model}: {it.shape[0]} runs, compile + first {t_first:.1f} s; {1e3 * t / chunk:.2f} ms/step;"
+        print(f"loop {_label(mpc)} {model}: {it.shape[0]} runs, compile + first {t_first:.1f} s; {1e3 * t / chunk:.2f} ms/step;"
               f" largest iterations/step {mx / chunk:.1f} (mean {it.mean():.1f}); {1e3 * t / mx:.3f} ms per iteration",
               flush=True)
 
 
-def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_warps: int = 2, lanes: int = 0,
-          seeds=None):
+def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes: int = 0, seeds=None):
     import jax
 
-    runs, s, adv = _group_program(model, kkt, steps, 2 * steps, num_warps, lanes, seeds)
+    runs, s, adv = _group_program(model, mpc, steps, 2 * steps, lanes, seeds)
     # One compiled executable, run and read: its text maps kernels to stages.
     adv = adv.lower((runs,), s).compile()
     scopes = hlo_scopes(adv.as_text())
     s, _ = jax.block_until_ready(adv((runs,), s))
-    d = os.path.join(out, f"trace_{model}_{kkt}")
+    d = os.path.join(out, f"trace_{model}_{mpc['kkt_solver']}")
     t0 = time.perf_counter()
     with jax.profiler.trace(d, create_perfetto_trace=True):
         s, logs = jax.block_until_ready(adv((runs,), s))
@@ -327,7 +332,7 @@ def trace(model: str, kkt: str, out: str, steps: int = 5, top: int = 20, num_war
     # Vmapped (lanes 0) every run does the batch's largest count; run by run, each its own.
     it = np.asarray(logs[0].mpc_iterations)
     mx = int(it.max(axis=0).sum() if lanes == 0 else it.sum())
-    print(f"trace {model} {kkt}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations"
+    print(f"trace {model} {_label(mpc)}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations"
           f" ({'largest per step' if lanes == 0 else 'all runs'})"
           f" {mx}; device events {agg['device_events']}, device busy {agg['device_busy_us'] / 1e3:.1f} ms")
     for p, t, c, us in agg["threads"][:6]:
@@ -349,6 +354,8 @@ def main(argv=None):
                     help="models of the loop/trace parts; 'mixed' = the sweep's one program of all models")
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
+    ap.add_argument("--ls-batch", default="auto", help="Armijo trials side by side (MPCConfig.ls_batch); auto as "
+                                                       "the sweep's (sims.common.ls_batch)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
                          "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
@@ -358,7 +365,10 @@ def main(argv=None):
 
     import jaxsf  # noqa: F401  (float64)
 
-    args.kkt_solver = kkt_solver(args.kkt_solver)
+    from jaxsf.config import MPCConfig
+
+    mpc = {"kkt_solver": kkt_solver(args.kkt_solver), "num_warps": args.num_warps,
+           "ls_batch": ls_batch(args.ls_batch, MPCConfig().max_ls)}
 
     print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
     for part in args.parts:
@@ -367,10 +377,9 @@ def main(argv=None):
         elif part == "fused":
             fused()
         elif part == "loop":
-            loop(args.models, args.kkt_solver, num_warps=args.num_warps, lanes=args.lanes, seeds=args.seeds)
+            loop(args.models, mpc, lanes=args.lanes, seeds=args.seeds)
         else:
-            trace(args.models[0], args.kkt_solver, args.out, num_warps=args.num_warps, lanes=args.lanes,
-                  seeds=args.seeds)
+            trace(args.models[0], mpc, args.out, lanes=args.lanes, seeds=args.seeds)
 
 
 if __name__ == "__main__":

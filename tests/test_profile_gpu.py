@@ -78,15 +78,29 @@ def test_aggregate_scopes_matches_device_events_by_hlo_op_then_name(tmp_path):
           dict(ph="X", pid=1, tid=1, name="fusion_3", ts=8, dur=1.0),
           dict(ph="X", pid=1, tid=1, name="memcpy", ts=9, dur=0.5),
           dict(ph="X", pid=2, tid=1, name="fusion_3", ts=0, dur=100.0, args=dict(hlo_op="fusion.3")),
-          # A control-flow event spanning two others on its thread: only its children count.
+          # Kernels of a command buffer may overlap on the device: each counts.
           dict(ph="X", pid=1, tid=2, name="while_1", ts=20, dur=10.0),
           dict(ph="X", pid=1, tid=2, name="fusion_3", ts=21, dur=2.0),
-          dict(ph="X", pid=1, tid=2, name="fusion_3", ts=24, dur=3.0)]
+          dict(ph="X", pid=1, tid=2, name="fusion_3", ts=22, dur=3.0)]
     p = tmp_path / "t.trace.json.gz"
     _write(str(p), meta + ev)
     got = aggregate_scopes(str(p), {"fusion_3": "sf_ip_qp", "custom_call_1": "sf_sensor", "while_1": "sf_mpc"})
     # The host event is not counted where the trace has device events.
-    assert got == {"sf_sensor": [1, 4.0], "sf_ip_qp": [4, 8.0], "(unmatched)": [1, 0.5]}
+    assert got == {"sf_sensor": [1, 4.0], "sf_ip_qp": [4, 8.0], "sf_mpc": [1, 10.0], "(unmatched)": [1, 0.5]}
+
+
+def test_aggregate_scopes_counts_only_leaf_events_of_a_cpu_trace(tmp_path):
+    meta = [dict(ph="M", name="process_name", pid=2, args=dict(name="/host:CPU"))]
+    # A control-flow thunk spanning two others on its thread: only its children count.
+    ev = [dict(ph="X", pid=2, tid=1, name="while", ts=20, dur=10.0, args=dict(hlo_op="while.1")),
+          dict(ph="X", pid=2, tid=1, name="f", ts=21, dur=2.0, args=dict(hlo_op="fusion.3")),
+          dict(ph="X", pid=2, tid=1, name="f", ts=24, dur=3.0, args=dict(hlo_op="fusion.3")),
+          dict(ph="X", pid=2, tid=1, name="f", ts=40, dur=1.0, args=dict(hlo_op="while.1")),
+          dict(ph="X", pid=2, tid=3, name="python", ts=0, dur=99.0)]  # no hlo_op: not XLA's
+    p = tmp_path / "c.trace.json.gz"
+    _write(str(p), meta + ev)
+    got = aggregate_scopes(str(p), {"fusion_3": "sf_ip_qp", "while_1": "sf_mpc"})
+    assert got == {"sf_ip_qp": [2, 5.0], "sf_mpc": [1, 1.0]}
 
 
 def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):

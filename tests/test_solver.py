@@ -453,6 +453,50 @@ def test_riccati_unroll_changes_nothing_but_speed(unroll):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-12 * np.max(np.abs(np.asarray(a)))
 
 
+def _sequential_backtrack(phi, a_p, phi0, dphi, slack, max_ls):
+    """The textbook loop (Python floats): halve until Armijo holds, at most max_ls times."""
+    a, k = a_p, 0
+    while k < max_ls and not (phi(a) <= phi0 + 1e-4 * a * dphi + slack):
+        a, k = 0.5 * a, k + 1
+    return a, k
+
+
+@settings(max_examples=100, deadline=None)
+@given(max_ls=hst.integers(1, 14), width=hst.integers(1, 14), k_ok=hst.integers(0, 20),
+       a_p=hst.floats(1e-6, 1.0), skip=hst.booleans(), noise=hst.booleans())
+def test_blocked_backtracking_takes_the_sequential_step(max_ls, width, k_ok, a_p, skip, noise):
+    """solver._backtrack with any block width picks the same (alpha, k) as
+    the sequential loop, exactly (alpha = a_p 2^-k), on merit functions whose
+    first acceptable trial is k_ok (beyond max_ls: none), with or without
+    NaN/inf trials before it; a skipped problem gets k = max_ls."""
+    width = min(width, max_ls)
+    bad = np.nan if noise else 1.0  # a rejected trial: NaN, or an increase
+
+    def phi(a):  # accept exactly from trial k_ok on (a <= a_p 2^-k_ok)
+        return jnp.where(a <= a_p * 0.5 ** k_ok, -1.0, bad)
+
+    got_a, got_k = jax.jit(lambda a: solver._backtrack(phi, a, 0.0, -1e-300, 0.0, max_ls, width, jnp.asarray(skip)))(
+        a_p)
+    want_a, want_k = _sequential_backtrack(lambda a: float(phi(a)), a_p, 0.0, -1e-300, 0.0, max_ls)
+    if skip:
+        want_k, want_a = max_ls, a_p * 0.5 ** max_ls
+    assert int(got_k) == want_k and float(got_a) == want_a
+
+
+@pytest.mark.parametrize("width", [3, CFG.mpc.max_ls])
+def test_ls_batch_changes_nothing_but_speed(small, width):
+    """MPCConfig.ls_batch only evaluates the Armijo trials side by side: the
+    batch of loop states, random and pushed starts (which backtrack: checked)
+    solves to the same bits, iteration and backtrack counts included."""
+    cfg = dataclasses.replace(CFG.mpc, ls_batch=width)
+    for kind in KINDS:
+        inst, s = small[kind]
+        sol, status, stats = batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"])
+        assert int(np.sum(s["stats"].backtracks)) > 0
+        for a, b in zip(jax.tree.leaves((sol, status, stats)), jax.tree.leaves((s["sol"], s["status"], s["stats"]))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @settings(max_examples=40, deadline=None)
 @given(n=hst.integers(1, 8), m=hst.integers(1, 14), seed=hst.integers(0, 2**31 - 1),
        log_cond=hst.floats(0.0, 8.0))
