@@ -434,7 +434,9 @@ def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
         b, _, _ = ls
         ks = b + offsets
         a = a_p * scale[ks]
-        phi = jax.vmap(trial)(a)
+        # width 1 calls the trial unbatched: the same program as the plain
+        # loop, whose round-off the single-run tests pin down.
+        phi = trial(a[0])[None] if width == 1 else jax.vmap(trial)(a)
         ok = (phi <= phi0 + _ARMIJO * a * dphi + slack) & (ks < max_ls)
         return b + width, b + jnp.argmax(ok), jnp.any(ok)
 
