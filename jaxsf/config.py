@@ -215,9 +215,10 @@ class MPCConfig:
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
-    # sequential backtracking (least work: the CPU's choice); a GPU pays per
-    # kernel launch and per loop iteration, so evaluating several trials in
-    # one pass is cheaper there (max_ls: all in one pass).
+    # sequential backtracking, the least work (a CPU's choice: 4 and 12 were
+    # 9 % and 32 % slower per step on the 2-core CPU); a GPU pays per kernel
+    # launch and per loop iteration, so several trials in one pass may be
+    # cheaper there (not measured yet).
     ls_batch: int = 1
 
     def __post_init__(self):

@@ -27,9 +27,9 @@ def add_solver_options(p) -> None:
                         "auto: fused on an NVIDIA GPU, condensed on another GPU, riccati otherwise")
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
-    p.add_argument("--ls-batch", default="auto",
-                   help="Armijo trials evaluated side by side (MPCConfig.ls_batch, 1..max_ls; speed only); "
-                        "auto: all max_ls on a GPU, 1 otherwise")
+    p.add_argument("--ls-batch", type=int, default=None,
+                   help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
+                        "1..max_ls, default 1; speed only, the same results to the bit)")
 
 
 def kkt_solver(name: str) -> str:
@@ -48,27 +48,12 @@ def kkt_solver(name: str) -> str:
     return "fused" if "nvidia" in jax.devices()[0].device_kind.lower() else "condensed"
 
 
-def ls_batch(value, max_ls: int) -> int:
-    """Resolve --ls-batch: an int as given (MPCConfig validates it), "auto":
-    ``max_ls`` on a GPU (every trial in one pass: a GPU step is bound by
-    kernel launches, not flops), 1 otherwise (sequential backtracking does
-    the least work, which a CPU pays for)."""
-    if value != "auto":
-        try:
-            return int(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"ls_batch must be 'auto' or an integer in [1, {max_ls}], got {value!r}") from None
-    import jax
-
-    return max_ls if jax.default_backend() == "gpu" else 1
-
-
 def apply_solver_options(cfg, args):
     """cfg with the MPC speed settings of ``args`` (validated by MPCConfig)."""
-    kw = {"kkt_solver": kkt_solver(args.kkt_solver),
-          "ls_batch": ls_batch(getattr(args, "ls_batch", "auto"), cfg.mpc.max_ls)}
+    kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
     if args.unroll is not None:
         kw["unroll"] = args.unroll
-    if getattr(args, "num_warps", None) is not None:
-        kw["num_warps"] = args.num_warps
+    for f in ("num_warps", "ls_batch"):
+        if getattr(args, f, None) is not None:
+            kw[f] = getattr(args, f)
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))

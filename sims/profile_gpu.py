@@ -56,7 +56,7 @@ from typing import Dict
 
 import numpy as np
 
-from sims.common import KKT_CHOICES, kkt_solver, ls_batch
+from sims.common import KKT_CHOICES, kkt_solver
 
 PARTS = ("micro", "fused", "loop", "trace")
 
@@ -354,8 +354,7 @@ def main(argv=None):
                     help="models of the loop/trace parts; 'mixed' = the sweep's one program of all models")
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
-    ap.add_argument("--ls-batch", default="auto", help="Armijo trials side by side (MPCConfig.ls_batch); auto as "
-                                                       "the sweep's (sims.common.ls_batch)")
+    ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
                          "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
@@ -365,10 +364,8 @@ def main(argv=None):
 
     import jaxsf  # noqa: F401  (float64)
 
-    from jaxsf.config import MPCConfig
-
     mpc = {"kkt_solver": kkt_solver(args.kkt_solver), "num_warps": args.num_warps,
-           "ls_batch": ls_batch(args.ls_batch, MPCConfig().max_ls)}
+           "ls_batch": args.ls_batch}
 
     print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
     for part in args.parts:

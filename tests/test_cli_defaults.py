@@ -17,19 +17,16 @@ def test_auto_kkt_solver_follows_the_backend(monkeypatch, backend, kind, want):
     assert kkt_solver("condensed") == "condensed"  # an explicit choice is kept
 
 
-@pytest.mark.parametrize("backend, value, want", [("cpu", "auto", 1), ("gpu", "auto", 12), ("gpu", "3", 3),
-                                                  ("cpu", 7, 7)])
-def test_auto_ls_batch_follows_the_backend(monkeypatch, backend, value, want):
-    import jax
 
-    from sims.common import ls_batch
+def test_solver_options_reach_the_config():
+    import argparse
 
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    assert ls_batch(value, 12) == want
+    from jaxsf.config import default_config
+    from sims.common import add_solver_options, apply_solver_options
 
-
-def test_ls_batch_option_rejects_a_non_integer():
-    from sims.common import ls_batch
-
+    p = argparse.ArgumentParser()
+    add_solver_options(p)
+    cfg = apply_solver_options(default_config(), p.parse_args(["--ls-batch", "5", "--kkt-solver", "condensed"]))
+    assert (cfg.mpc.ls_batch, cfg.mpc.kkt_solver, cfg.mpc.num_warps) == (5, "condensed", 2)
     with pytest.raises(ValueError, match="ls_batch"):
-        ls_batch("many", 12)
+        apply_solver_options(default_config(), p.parse_args(["--ls-batch", "13"]))
