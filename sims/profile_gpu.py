@@ -1,6 +1,6 @@
 """Where a sweep step's time goes on an accelerator (or a CPU).
 
-``python -m sims.profile_gpu PART [--kkt-solver K] [--models M ...] [--lanes L] [--seeds S ...] [--out DIR]``
+``python -m sims.profile_gpu PART [--kkt-solver K] [--ls-batch K] [--models M ...] [--lanes L] [--seeds S ...] [--out DIR]``
 
 Parts (several may be given; each prints lines tagged with its name):
 
