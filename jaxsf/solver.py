@@ -438,10 +438,11 @@ def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
         # loop, whose round-off the single-run tests pin down.
         phi = trial(a[0])[None] if width == 1 else jax.vmap(trial)(a)
         ok = (phi <= phi0 + _ARMIJO * a * dphi + slack) & (ks < max_ls)
-        return b + width, b + jnp.argmax(ok), jnp.any(ok)
+        found = jnp.any(ok)
+        return b + width, jnp.where(found, b + jnp.argmax(ok), max_ls), found
 
-    _, k, found = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
-    k = jnp.where(found & ~skip, k, max_ls)
+    # k stays max_ls unless a trial is accepted (a skipped problem runs none).
+    _, k, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
     return a_p * scale[k], k
 
 

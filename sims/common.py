@@ -51,9 +51,7 @@ def kkt_solver(name: str) -> str:
 def apply_solver_options(cfg, args):
     """cfg with the MPC speed settings of ``args`` (validated by MPCConfig)."""
     kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
-    if args.unroll is not None:
-        kw["unroll"] = args.unroll
-    for f in ("num_warps", "ls_batch"):
+    for f in ("unroll", "num_warps", "ls_batch"):
         if getattr(args, f, None) is not None:
             kw[f] = getattr(args, f)
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))

@@ -279,9 +279,7 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
                        sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
-    sweep = config.SweepConfig(models=models)
-    if seeds is not None:
-        sweep = config.SweepConfig(seeds=tuple(seeds), models=models)
+    sweep = config.SweepConfig(models=models, **({} if seeds is None else {"seeds": tuple(seeds)}))
     g = sw.plan(sweep, cfg, "pad", mixed=model == "mixed")[0]
     runs = sw.build_runs(g, cfg)
     return runs, sw.make_init((g,), lanes)((runs,)), sw.make_advance((g,), chunk, lanes)
