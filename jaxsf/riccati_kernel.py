@@ -76,8 +76,11 @@ def _tmv(a, v):
     return jnp.sum(a * v[:, None], axis=0)
 
 
-def _kernel(A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref,
-            dU_ref, dX_ref, K_ref, kff_ref, *, n: int, barrier):
+def _kernel(*refs, n: int, barrier, ragged: bool):
+    if ragged:
+        A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref, n_ref, dU_ref, dX_ref, K_ref, kff_ref = refs
+    else:
+        A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref, dU_ref, dX_ref, K_ref, kff_ref = refs
     A, At, B, Bt = A_ref[...], At_ref[...], B_ref[...], Bt_ref[...]
     ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
     cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
@@ -86,9 +89,16 @@ def _kernel(A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref,
     eye_x = (jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 0)
              == jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 1)).astype(A.dtype)
 
+    # na: the stages the backward sweep visits.  Ragged, only the active
+    # ones: padding stages (no cost, no bounds, R = 1, r = 0) have P = 0,
+    # p = 0 and zero gains exactly, so the sweep can start at the last
+    # active stage with what the padded sweep reaches there (its P is the
+    # symmetrised Q_{na-1}), and the result is the same to the bit.
+    na = n_ref[0] if ragged else n
+
     def back(i, carry):
         P, p = carry
-        k = n - 1 - i
+        k = na - 1 - i
         Rk, rk = R_ref[k], r_ref[k]
         BtP = _mm(Bt, P)  # (8, 16)
         H = _mm(BtP, B) + jnp.where(ru == cu, Rk[None, :], 0.0)  # B^T P B + diag(R)
@@ -120,11 +130,16 @@ def _kernel(A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref,
         pn = qk + _mv(At, p) + _tmv(G0, kff)
         return Pn, pn
 
-    jax.lax.fori_loop(0, n, back, (Q_ref[n - 1], q_ref[n - 1]))
+    P0 = Q_ref[na - 1]
+    if ragged:
+        P0 = jnp.where(na < n, 0.5 * (P0 + _tmm(P0, eye_x)), P0)
+    jax.lax.fori_loop(0, na, back, (P0, q_ref[na - 1]))
     barrier()  # the forward pass reads gains other threads wrote
 
     def fwd(k, dx):
         du = _mv(K_ref[k], dx) + kff_ref[k]
+        if ragged:  # padding stages: no gains were written, the step is zero
+            du = jnp.where(k < na, du, 0.0)
         dxn = _mv(A, dx) + _mv(B, du)
         dU_ref[k] = du
         dX_ref[k] = dxn
@@ -138,7 +153,7 @@ def _on_gpu() -> bool:
 
 
 @functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret"))
-def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None):
+def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None):
     """The barrier QP of :func:`jaxsf.solver.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 
@@ -146,6 +161,12 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     u_0..u_{N-1}.  Unbatched; under ``vmap`` the batch is the kernel grid.
     ``num_warps`` (static): Triton warps per problem (speed only).
     ``interpret`` (static): run in Pallas' interpreter; None = off a GPU.
+    ``n_active``: None, or a () int in 1..N (may be traced): the stages
+    k < n_active are the problem's own and the rest padding, which must be
+    as :mod:`jaxsf.solver` builds it (Q = 0, q = 0, R = 1, r = 0).  The
+    backward sweep then visits only the active stages (in a batch of mixed
+    horizons, a program's work is its own horizon's, not the longest); the
+    answer is the padded sweep's to the bit.
     Returns dU (N, 6), dX (N, 12).
     """
     N = R.shape[0]
@@ -167,6 +188,9 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
         params = {"compiler_params": pltriton.CompilerParams(num_warps=num_warps, num_stages=1)}
     out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, NXP), f64),
                  jax.ShapeDtypeStruct((N, NUP, NXP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
-    dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel, n=N, barrier=barrier), out_shape=out_shape,
-                                  interpret=interpret, name="jaxsf_riccati", **params)(*mats, Qp, qp, Rp, rp)
+    ragged = n_active is not None
+    extra = (jnp.clip(jnp.asarray(n_active, jnp.int32), 1, N).reshape(1),) if ragged else ()
+    dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel, n=N, barrier=barrier, ragged=ragged),
+                                  out_shape=out_shape, interpret=interpret, name="jaxsf_riccati",
+                                  **params)(*mats, Qp, qp, Rp, rp, *extra)
     return dU[:, :NU], dX[:, :NX]

@@ -303,14 +303,19 @@ def condensed_solve(dt: float, Q, q, R, r):
     return dU, dX
 
 
-def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r):
-    """The barrier QP step by the linear solver ``cfg.kkt_solver`` names."""
+def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r, n_active=None):
+    """The barrier QP step by the linear solver ``cfg.kkt_solver`` names.
+
+    ``n_active``: None or the () number of active stages of a padded
+    problem (padding as :func:`solve` builds it); only the fused kernel
+    uses it, to skip the padding's backward sweep (same result).
+    """
     if cfg.kkt_solver == "condensed":
         return condensed_solve(dt, Q, q, R, r)
     if cfg.kkt_solver == "fused":
         from jaxsf.riccati_kernel import riccati_solve_fused
 
-        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps)
+        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
     return riccati_solve(dt, Q, q, R, r, unroll=cfg.unroll)
 
 
@@ -470,6 +475,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
     tol = cfg.tol
     m = data.mask[:, None]
     act = m > 0
+    n_act = jnp.sum(act).astype(jnp.int32)  # active stages (the mask's ones come first)
     U0 = jnp.where(jnp.isfinite(warm.U) & act, warm.U, 0.0)
     U0, X0, _ = interior_rollout(st, data.x0, U0)
     U0 = jnp.where(act, U0, 0.0)
@@ -529,7 +535,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
                 # definite: then the iteration takes no step and the next one
                 # uses the Gauss-Newton Hessian (always positive definite).
                 Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
-            dU, dX = qp_step(cfg, st.dt, Q, q, R, r)
+            dU, dX = qp_step(cfg, st.dt, Q, q, R, r, n_active=n_act)
             step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
             dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)
         with jax.named_scope("sf_ip_line_search"):

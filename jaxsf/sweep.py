@@ -496,6 +496,7 @@ class SweepResult(NamedTuple):
     wall_s: float  # wall time of this call's computation (compile included)
     compile_s: float  # time of the first (compiling) call
     problems: List[str]  # store/checkpoint files that were rejected
+    records_s: float = 0.0  # of wall_s: summarising and writing the records and traces at the end
 
 
 def all_keys(sweep: SweepConfig) -> List[RunKey]:
@@ -645,7 +646,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     groups = plan(sweep, cfg, strategy, plant, exclude=list(done), sensor=sensor_name(sensor, sweep, cfg),
                   mixed=mixed) if len(done) < len(keys) else []
     t0 = time.perf_counter()
-    compile_s = 0.0
+    compile_s = records_s = 0.0
     computed = 0
     if groups:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
@@ -671,17 +672,26 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                    unit="step", disable=not progress)
         first = True
         n_chunks = 0
+        n_todo = (n_steps - steps_done) // chunk
+        if max_chunks is not None:
+            n_todo = min(n_todo, max_chunks)
+        # Chunk k + 1 is dispatched before chunk k's logs are copied and
+        # checkpointed (JAX dispatches asynchronously), so the host's work
+        # overlaps the device's instead of idling it between chunks.
+        pending = adv_fn(runs, states) if n_todo else None
         while steps_done < n_steps:
-            if max_chunks is not None and n_chunks >= max_chunks:
+            if n_chunks >= n_todo:
                 bar.close()
                 return SweepResult([done[k] for k in keys if k in done], 0, time.perf_counter() - t0, compile_s,
                                    store.problems)
             n_chunks += 1
-            states, new_logs = adv_fn(runs, states)
+            states, new_logs = pending
             jax.block_until_ready(new_logs)
             if first:
                 compile_s = time.perf_counter() - t_c
                 first = False
+            if n_chunks < n_todo:
+                pending = adv_fn(runs, states)
             new_logs = jax.tree.map(np.asarray, new_logs)
             logs = new_logs if logs is None else jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), logs,
                                                                new_logs)
@@ -690,6 +700,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                 save_checkpoint(ck_path, ck_fp, steps_done, (states, logs))
             bar.update(chunk)
         bar.close()
+        t_rec = time.perf_counter()
         for g, glog in zip(groups, logs):
             for i, k in enumerate(g.keys):
                 log_i = jax.tree.map(lambda a: a[i], glog)
@@ -701,7 +712,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                 computed += 1
         if os.path.exists(ck_path):
             os.unlink(ck_path)
-    return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems)
+        records_s = time.perf_counter() - t_rec
+    return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems,
+                       records_s)
 
 
 def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):

@@ -197,7 +197,8 @@ def one_sweep(args, cfg, sweep, out):
     computed = res.computed + sum(w["computed"] for w in workers)
     # with workers: the busiest worker's time in its programs' first chunks (compilation + one chunk)
     first_call = res.compile_s if not workers else max(w["first_call_s"] for w in workers)
-    meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "workers": workers,
+    meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "records_s": res.records_s,
+            "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
@@ -212,7 +213,7 @@ def one_sweep(args, cfg, sweep, out):
         meta["device_peak_bytes_in_use"] = max(peaks)
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {computed} runs in {wall:.1f} s (first call incl. compilation {first_call:.1f} s"
-          + (f"; {len(workers)} worker processes" if workers else "")
+          + (f"; {len(workers)} worker processes" if workers else f"; records and traces {res.records_s:.1f} s")
           + f"; peak host memory per process {meta['host_max_rss_mib']:.0f} MiB)"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())

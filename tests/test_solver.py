@@ -581,8 +581,41 @@ def test_fused_riccati_kernel_equals_riccati(n):
     assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad)[0])))
 
 
-def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda():
-    """Without a GPU: the vmapped kernel lowers for CUDA (Pallas -> Triton IR,
+def _padded_lq(rng, n, N):
+    """A random n-stage SPD LQ problem padded to N stages as jaxsf.solver pads
+    (Q = 0, q = 0, R = 1, r = 0 on the padding)."""
+    Q, q, R, r = (np.asarray(a) for a in _random_lq(rng, n))
+    pad = lambda a, v: np.concatenate([a, np.full((N - n,) + a.shape[1:], v)], 0)  # noqa: E731
+    return (pad(Q, 0.0), pad(q, 0.0), pad(R, 1.0), pad(r, 0.0)), (Q, q, R, r)
+
+
+def test_fused_riccati_kernel_ragged_equals_padded():
+    """With n_active the fused kernel sweeps only the active stages of each
+    problem of a mixed-horizon batch (n = 1, 7, 50 of N = 50): dU and dX are
+    those of the padded sweep to the bit, and the active part equals
+    riccati_solve of the unpadded problem to 1e-10 relative."""
+    from jaxsf.riccati_kernel import riccati_solve_fused
+
+    rng = np.random.default_rng(5)
+    N, ns = 50, (1, 7, 50)
+    probs = [_padded_lq(rng, n, N) for n in ns]
+    Q, q, R, r = (jnp.stack(a) for a in zip(*[p for p, _ in probs]))
+    nact = jnp.asarray(ns)
+    padded = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
+    ragged = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], n_active=a[4])))(Q, q, R, r, nact)
+    for a, b in zip(padded, ragged):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for i, (n, (_, own)) in enumerate(zip(ns, probs)):
+        ref = solver.riccati_solve(0.01, *(jnp.asarray(a) for a in own))
+        for a, b in zip(ref, ragged):
+            a, b = np.asarray(a), np.asarray(b)[i, :n]
+            assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))
+        assert np.all(np.asarray(ragged[0])[i, n:] == 0.0)
+
+
+@pytest.mark.parametrize("ragged", [False, True])
+def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged):
+    """Without a GPU: the vmapped kernel, padded or ragged (n_active), lowers for CUDA (Pallas -> Triton IR,
     where unsupported ops or non-power-of-two blocks fail) to exactly one
     Triton custom call whose grid is the batch.  Compiling that IR to PTX
     needs the GPU machine (sims.profile_gpu fused)."""
@@ -591,8 +624,10 @@ def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda():
     from jaxsf.riccati_kernel import riccati_solve_fused
 
     B, N = 4, 50
-    args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)))
-    f = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, num_warps=2, interpret=False)))
+    args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)),
+            jnp.asarray([1, 2, 30, 50]))
+    f = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], num_warps=2, interpret=False,
+                                                        n_active=a[4] if ragged else None)))
     txt = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     calls = re.findall(r"custom_call @__gpu\$xla\.gpu\.triton", txt)
     assert len(calls) == 1, txt[:2000]
