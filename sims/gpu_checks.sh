@@ -1,0 +1,65 @@
+#!/bin/bash
+# One device call's worth of GPU measurements of the sweep (sessions 10-11 plan).
+#
+#   LIMIT=570 [BASE=DIR] bash sims/gpu_checks.sh      # run from the repo root; logs go to $OUT (or ./gpu_out)
+#
+# In order, each step only if the time left (LIMIT seconds from the start)
+# allows it:
+#   1. `sims.profile_gpu loop --models mixed` (the GPU sweep's one program,
+#      ms per step and per interior-point iteration) with --ls-batch 1 and 12,
+#      and with the baseline tree BASE (a `git archive REV jaxsf sims` of an
+#      older revision, for a same-machine comparison) if given;
+#   2. the full sweep (`sims.sweep --chunk 50`, GPU defaults) with the faster
+#      --ls-batch, into an empty persistent compilation cache, then again warm;
+#   3. --ls-batch 4; the baseline's cold sweep; compile-time and step-time
+#      probes with XLA_FLAGS (--xla_gpu_autotune_level=0, while-loop command
+#      buffers); `sims.profile_gpu fused` (kernel micro-benchmark, padded vs
+#      ragged on the sweep's horizon mix).
+# Results: loop.log, sweeps.log, one log per sweep, results.json of the cold
+# sweep, gpu.txt (card, driver, jax).
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+R=$PWD
+OUT=${OUT:-$R/gpu_out}
+mkdir -p "$OUT"
+T0=$(date +%s)
+LIMIT=${LIMIT:-570}
+left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
+el() { echo "[t=$(( $(date +%s) - T0 )) s] $*"; }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+L=$OUT/loop.log
+lp() {  # label, code dir, profile_gpu loop args...
+  local label=$1 dir=$2; shift 2
+  el "loop $label" | tee -a "$L"
+  (cd "$dir" && PYTHONPATH=$PWD timeout 75 python -m sims.profile_gpu loop --models mixed "$@" 2>&1 \
+     | grep -v cuda_timer | tee -a "$L")
+}
+sw() {  # name, code dir, cache dir, sims.sweep args...
+  local name=$1 dir=$2 cache=$3; shift 3
+  el "sweep $name" | tee -a "$OUT/sweeps.log"
+  ( cd "$dir" && export PYTHONPATH=$PWD JAXSF_JAX_CACHE_DIR=$cache \
+    && time timeout $(( $(left) - 5 )) python -m sims.sweep --out "/tmp/s_$name" --chunk 50 --no-progress "$@" ) \
+    > "$OUT/$name.log" 2>&1
+  grep -v cuda_timer "$OUT/$name.log" | grep "computed\|total\|real\|Error\|error" | tee -a "$OUT/sweeps.log"
+}
+lp "ls1" "$R" --ls-batch 1
+lp "ls12" "$R" --ls-batch 12
+if [ -n "$BASE" ] && [ "$(left)" -gt 300 ]; then lp "base ls1" "$BASE" --ls-batch 1; fi
+best=$(grep -o '[0-9.]* ms/step' "$L" | head -2 \
+       | awk 'BEGIN{split("1 12",w," ")} {i++; v=$1+0; if (min=="" || v<min){min=v; b=w[i]}} END{print b}')
+best=${best:-1}; el "faster ls_batch: $best" | tee -a "$L"
+rm -rf /tmp/c_new /tmp/c_base /tmp/s_cold /tmp/s_warm /tmp/s_base_cold
+sw cold "$R" /tmp/c_new --ls-batch "$best"
+cp /tmp/s_cold/results.json "$OUT/results.json" 2>/dev/null
+[ "$(left)" -gt 70 ] && sw warm "$R" /tmp/c_new --ls-batch "$best"
+[ "$(left)" -gt 60 ] && lp "ls4" "$R" --ls-batch 4
+if [ -n "$BASE" ] && [ "$(left)" -gt 80 ]; then sw base_cold "$BASE" /tmp/c_base; fi
+for flags in --xla_gpu_autotune_level=0 --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL; do
+  if [ "$(left)" -gt 60 ]; then XLA_FLAGS=$flags lp "ls$best XLA_FLAGS=$flags" "$R" --ls-batch "$best"; fi
+done
+if [ "$(left)" -gt 40 ]; then
+  el "fused micro" | tee -a "$L"
+  PYTHONPATH=$R timeout $(( $(left) - 3 )) python -m sims.profile_gpu fused 2>&1 | grep -v cuda_timer | tee -a "$L"
+fi
+el done
