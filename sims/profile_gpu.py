@@ -361,7 +361,7 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes:
               f" {c / max(mx, 1):7.1f} per iteration", flush=True)
 
 
-def main(argv=None):
+def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
     ap.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
@@ -375,7 +375,11 @@ def main(argv=None):
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
                          "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="surface seeds of the program (default 0..9)")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    args = _parse(argv)
     import jax
 
     import jaxsf  # noqa: F401  (float64)

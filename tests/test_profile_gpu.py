@@ -134,3 +134,51 @@ def test_trace_part_prints_every_stage_of_the_run_by_run_program(tmp_path, capsy
     assert {"sf_sensor", "sf_estimate", "sf_mpc", "sf_plant", "sf_ip_qp", "sf_ip_line_search",
             "sf_ip_derivatives", "sf_ip_update"} <= scopes
     assert "iterations (all runs)" in out
+
+
+def test_gpu_checks_script_calls_only_options_that_exist(tmp_path):
+    """sims/gpu_checks.sh (the one-device-call measurement plan) run with a
+    recording stand-in for python: it reaches every step, picks the faster
+    --ls-batch from the loop lines, and every sims.sweep / sims.profile_gpu
+    command it issues parses with the real CLI parsers (so renaming an option
+    breaks this test, not a GPU lease)."""
+    import os
+    import shlex
+    import stat
+    import subprocess
+
+    from sims import profile_gpu, sweep
+
+    calls = tmp_path / "calls.txt"
+    shim = tmp_path / "bin" / "python"
+    shim.parent.mkdir()
+    # ls 12 reported faster than ls 1, so the sweeps must get --ls-batch 12.
+    shim.write_text("#!/bin/bash\n"
+                    f"printf '%q ' \"$@\" >> {shlex.quote(str(calls))}; echo >> {shlex.quote(str(calls))}\n"
+                    "case \"$*\" in\n"
+                    " *loop*'--ls-batch 12'*) echo 'loop fused ls12 mixed: 270 runs; 40.00 ms/step';;\n"
+                    " *loop*) echo 'loop fused ls1 mixed: 270 runs; 50.00 ms/step';;\n"
+                    "esac\n")
+    shim.chmod(shim.stat().st_mode | stat.S_IEXEC)
+    base = tmp_path / "base"
+    base.mkdir()
+    out = tmp_path / "out"
+    env = dict(os.environ, PATH=f"{shim.parent}:{os.environ['PATH']}", OUT=str(out), LIMIT="500", BASE=str(base))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run(["bash", os.path.join(root, "sims", "gpu_checks.sh")], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "faster ls_batch: 12" in res.stdout and "] done" in res.stdout
+    lines = [shlex.split(x) for x in calls.read_text().splitlines() if x.strip()]
+    mods = {}
+    for argv in lines:
+        if argv[:1] == ["-m"]:
+            mods.setdefault(argv[1], []).append(argv[2:])
+    assert len(mods.get("sims.profile_gpu", [])) >= 6 and len(mods.get("sims.sweep", [])) == 3
+    for argv in mods["sims.profile_gpu"]:
+        profile_gpu._parse(argv)
+    for argv in mods["sims.sweep"]:
+        args = sweep._parse(argv)
+        assert args.chunk == 50 and args.no_progress
+    new_sweeps = [a for a in mods["sims.sweep"] if "--ls-batch" in a]
+    assert len(new_sweeps) == 2 and all(a[a.index("--ls-batch") + 1] == "12" for a in new_sweeps)
