@@ -15,12 +15,15 @@
 #      probes with XLA_FLAGS (--xla_gpu_autotune_level=0, while-loop command
 #      buffers); `sims.profile_gpu fused` (kernel micro-benchmark, padded vs
 #      ragged on the sweep's horizon mix).
+# WORK (default /tmp/jaxsf_gpu_checks) holds the sweeps' folders and caches.
 # Results: loop.log, sweeps.log, one log per sweep, results.json of the cold
 # sweep, gpu.txt (card, driver, jax).
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 R=$PWD
 OUT=${OUT:-$R/gpu_out}
-mkdir -p "$OUT"
+W=${WORK:-/tmp/jaxsf_gpu_checks}  # sweep folders and compilation caches, emptied first
+rm -rf "$W"
+mkdir -p "$OUT" "$W"
 T0=$(date +%s)
 LIMIT=${LIMIT:-570}
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
@@ -39,7 +42,7 @@ sw() {  # name, code dir, cache dir, sims.sweep args...
   local name=$1 dir=$2 cache=$3; shift 3
   el "sweep $name" | tee -a "$OUT/sweeps.log"
   ( cd "$dir" && export PYTHONPATH=$PWD JAXSF_JAX_CACHE_DIR=$cache \
-    && time timeout $(( $(left) - 5 )) python -m sims.sweep --out "/tmp/s_$name" --chunk 50 --no-progress "$@" ) \
+    && time timeout $(( $(left) - 5 )) python -m sims.sweep --out "$W/s_$name" --chunk 50 --no-progress "$@" ) \
     > "$OUT/$name.log" 2>&1
   grep -v cuda_timer "$OUT/$name.log" | grep "computed\|total\|real\|Error\|error" | tee -a "$OUT/sweeps.log"
 }
@@ -49,12 +52,11 @@ if [ -n "$BASE" ] && [ "$(left)" -gt 300 ]; then lp "base ls1" "$BASE" --ls-batc
 best=$(grep -o '[0-9.]* ms/step' "$L" | head -2 \
        | awk 'BEGIN{split("1 12",w," ")} {i++; v=$1+0; if (min=="" || v<min){min=v; b=w[i]}} END{print b}')
 best=${best:-1}; el "faster ls_batch: $best" | tee -a "$L"
-rm -rf /tmp/c_new /tmp/c_base /tmp/s_cold /tmp/s_warm /tmp/s_base_cold
-sw cold "$R" /tmp/c_new --ls-batch "$best"
-cp /tmp/s_cold/results.json "$OUT/results.json" 2>/dev/null
-[ "$(left)" -gt 70 ] && sw warm "$R" /tmp/c_new --ls-batch "$best"
+sw cold "$R" "$W/c_new" --ls-batch "$best"
+cp "$W/s_cold/results.json" "$OUT/results.json" 2>/dev/null
+[ "$(left)" -gt 70 ] && sw warm "$R" "$W/c_new" --ls-batch "$best"
 [ "$(left)" -gt 60 ] && lp "ls4" "$R" --ls-batch 4
-if [ -n "$BASE" ] && [ "$(left)" -gt 80 ]; then sw base_cold "$BASE" /tmp/c_base; fi
+if [ -n "$BASE" ] && [ "$(left)" -gt 80 ]; then sw base_cold "$BASE" "$W/c_base"; fi
 for flags in --xla_gpu_autotune_level=0 --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL; do
   if [ "$(left)" -gt 60 ]; then XLA_FLAGS=$flags lp "ls$best XLA_FLAGS=$flags" "$R" --ls-batch "$best"; fi
 done

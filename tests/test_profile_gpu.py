@@ -163,7 +163,8 @@ def test_gpu_checks_script_calls_only_options_that_exist(tmp_path):
     base = tmp_path / "base"
     base.mkdir()
     out = tmp_path / "out"
-    env = dict(os.environ, PATH=f"{shim.parent}:{os.environ['PATH']}", OUT=str(out), LIMIT="500", BASE=str(base))
+    env = dict(os.environ, PATH=f"{shim.parent}:{os.environ['PATH']}", OUT=str(out), LIMIT="500", BASE=str(base),
+               WORK=str(tmp_path / "work"))
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     res = subprocess.run(["bash", os.path.join(root, "sims", "gpu_checks.sh")], cwd=root, env=env,
                          capture_output=True, text=True, timeout=60)
