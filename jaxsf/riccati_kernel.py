@@ -77,10 +77,9 @@ def _tmv(a, v):
 
 
 def _kernel(*refs, n: int, barrier, ragged: bool):
-    if ragged:
-        A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref, n_ref, dU_ref, dX_ref, K_ref, kff_ref = refs
-    else:
-        A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref, dU_ref, dX_ref, K_ref, kff_ref = refs
+    # Inputs A, A^T, B, B^T, Q, q, R, r (and n_active when ragged); outputs dU, dX, K, kff.
+    A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref = refs[:8]
+    dU_ref, dX_ref, K_ref, kff_ref = refs[-4:]
     A, At, B, Bt = A_ref[...], At_ref[...], B_ref[...], Bt_ref[...]
     ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
     cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
@@ -94,7 +93,7 @@ def _kernel(*refs, n: int, barrier, ragged: bool):
     # p = 0 and zero gains exactly, so the sweep can start at the last
     # active stage with what the padded sweep reaches there (its P is the
     # symmetrised Q_{na-1}), and the result is the same to the bit.
-    na = n_ref[0] if ragged else n
+    na = refs[8][0] if ragged else n
 
     def back(i, carry):
         P, p = carry

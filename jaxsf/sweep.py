@@ -670,7 +670,6 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             store.problems.append(f"{ck_path}: checkpoint from another sweep or unreadable; starting over")
         bar = tqdm(total=n_steps, initial=steps_done, desc=f"sweep ({sum(len(g.keys) for g in groups)} runs)",
                    unit="step", disable=not progress)
-        first = True
         n_chunks = 0
         n_todo = (n_steps - steps_done) // chunk
         if max_chunks is not None:
@@ -687,9 +686,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             n_chunks += 1
             states, new_logs = pending
             jax.block_until_ready(new_logs)
-            if first:
+            if n_chunks == 1:
                 compile_s = time.perf_counter() - t_c
-                first = False
             if n_chunks < n_todo:
                 pending = adv_fn(runs, states)
             new_logs = jax.tree.map(np.asarray, new_logs)

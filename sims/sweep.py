@@ -197,7 +197,7 @@ def one_sweep(args, cfg, sweep, out):
     computed = res.computed + sum(w["computed"] for w in workers)
     # with workers: the busiest worker's time in its programs' first chunks (compilation + one chunk)
     first_call = res.compile_s if not workers else max(w["first_call_s"] for w in workers)
-    meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "records_s": res.records_s,
+    meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "records_s": None if workers else res.records_s,
             "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
