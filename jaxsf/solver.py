@@ -425,7 +425,7 @@ def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
     step is taken anyway: the fraction-to-boundary rule keeps it interior).
     ``width`` (static) trials are evaluated side by side per loop iteration
     (vmapped), so the result does not depend on it; a power-of-two scale
-    makes alpha exact.  ``skip``: a problem whose step is discarded (it has
+    makes alpha exact.  ``width == max_ls`` is one pass and no loop.  ``skip``: a problem whose step is discarded (it has
     finished and is in the loop only for its batch) evaluates no trial.
     """
     scale = jnp.asarray([0.5 ** k for k in range(max_ls + width)])
@@ -446,8 +446,14 @@ def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
         found = jnp.any(ok)
         return b + width, jnp.where(found, b + jnp.argmax(ok), max_ls), found
 
-    # k stays max_ls unless a trial is accepted (a skipped problem runs none).
-    _, k, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
+    if width >= max_ls:
+        # One pass holds every trial: no loop, so on a GPU no loop-condition
+        # round trip to the host (a skipped problem's trials are discarded).
+        _, k, _ = body((jnp.asarray(0), jnp.asarray(max_ls), skip))
+        k = jnp.where(skip, max_ls, k)
+    else:
+        # k stays max_ls unless a trial is accepted (a skipped problem runs none).
+        _, k, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
     return a_p * scale[k], k
 
 
