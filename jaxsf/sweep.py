@@ -497,6 +497,10 @@ class SweepResult(NamedTuple):
     compile_s: float  # time of the first (compiling) call
     problems: List[str]  # store/checkpoint files that were rejected
     records_s: float = 0.0  # of wall_s: summarising and writing the records and traces at the end
+    # Wall time from one chunk's completion to the next's, chunks 2.. (the
+    # first is in compile_s): the device's time per chunk unless the host's
+    # copying and checkpointing falls behind it.
+    chunk_s: Tuple[float, ...] = ()
 
 
 def all_keys(sweep: SweepConfig) -> List[RunKey]:
@@ -671,6 +675,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         bar = tqdm(total=n_steps, initial=steps_done, desc=f"sweep ({sum(len(g.keys) for g in groups)} runs)",
                    unit="step", disable=not progress)
         n_chunks = 0
+        chunk_s = []
         n_todo = (n_steps - steps_done) // chunk
         if max_chunks is not None:
             n_todo = min(n_todo, max_chunks)
@@ -682,12 +687,16 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             if n_chunks >= n_todo:
                 bar.close()
                 return SweepResult([done[k] for k in keys if k in done], 0, time.perf_counter() - t0, compile_s,
-                                   store.problems)
+                                   store.problems, 0.0, tuple(chunk_s))
             n_chunks += 1
             states, new_logs = pending
             jax.block_until_ready(new_logs)
+            t_done = time.perf_counter()
             if n_chunks == 1:
-                compile_s = time.perf_counter() - t_c
+                compile_s = t_done - t_c
+            else:
+                chunk_s.append(t_done - t_last)
+            t_last = t_done
             if n_chunks < n_todo:
                 pending = adv_fn(runs, states)
             new_logs = jax.tree.map(np.asarray, new_logs)
@@ -700,9 +709,10 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         bar.close()
         t_rec = time.perf_counter()
         for g, glog in zip(groups, logs):
+            summaries = summarize_on_host(glog)
             for i, k in enumerate(g.keys):
                 log_i = jax.tree.map(lambda a: a[i], glog)
-                rec = run_record(k, jax.tree.map(np.asarray, sim.summarize(log_i)), fp)
+                rec = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp)
                 if save_traces:
                     store.save_trace(k, log_i)
                 store.save(k, rec)
@@ -712,7 +722,26 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             os.unlink(ck_path)
         records_s = time.perf_counter() - t_rec
     return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems,
-                       records_s)
+                       records_s, tuple(chunk_s) if groups else ())
+
+
+@functools.lru_cache(maxsize=None)
+def _summarize_batch():
+    return jax.jit(jax.vmap(sim.summarize))
+
+
+def summarize_on_host(logs) -> sim.RunSummary:
+    """:func:`jaxsf.simulation.summarize` of every run of a batch of host
+    (numpy) logs with a leading run axis, as one jitted call on the CPU.
+
+    Returns a RunSummary of numpy arrays with a leading run axis.  On a GPU
+    the logs are already on the host; summarising them run by run there
+    dispatched ~10 eager device ops per run with their transfers (4.3 s of
+    a 270-run sweep on one H100, session 12), on the CPU in one call it is
+    one small program.
+    """
+    with jax.default_device(jax.devices("cpu")[0]):
+        return jax.tree.map(np.asarray, _summarize_batch()(logs))
 
 
 def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):

@@ -17,6 +17,20 @@ def use_all_cpu_cores() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
+def gpu_command_buffers() -> None:
+    """Let XLA:GPU run while loops and conditionals inside CUDA-graph command
+    buffers, so a loop trip no longer returns to the host for its condition
+    (the solver's interior-point and line-search loops, the estimator's
+    Levenberg-Marquardt loop).  One H100, session 12, the sweep's program
+    (``sims.profile_gpu loop --models mixed``): 42.45 against 44.63 ms per
+    step (docs/results/h100_session12).  Must run before jax starts its
+    backend; kept out if XLA_FLAGS already sets the option; XLA:CPU
+    ignores it."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_enable_command_buffer" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL".strip()
+
+
 def add_solver_options(p) -> None:
     """--unroll and --kkt-solver (MPCConfig speed settings; results agree to round-off)."""
     p.add_argument("--unroll", type=int, default=None,
@@ -29,7 +43,7 @@ def add_solver_options(p) -> None:
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
     p.add_argument("--ls-batch", type=int, default=None,
                    help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
-                        "1..max_ls, default 1; speed only, the same results to the bit)")
+                        "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only, the same results to the bit)")
 
 
 def kkt_solver(name: str) -> str:
@@ -48,10 +62,23 @@ def kkt_solver(name: str) -> str:
     return "fused" if "nvidia" in jax.devices()[0].device_kind.lower() else "condensed"
 
 
+def ls_batch(value):
+    """Resolve the --ls-batch default (None) for the default JAX backend: 4
+    on a GPU (one H100, session 12, the sweep's program: 42.41 ms per step
+    against 44.63 with 1 and 56.82 with 12; docs/results/h100_session12),
+    else None (MPCConfig's 1: on the 2-core CPU 4 and 12 were 9 % and 32 %
+    slower per step)."""
+    if value is not None:
+        return value
+    import jax
+
+    return 4 if jax.default_backend() == "gpu" else None
+
+
 def apply_solver_options(cfg, args):
     """cfg with the MPC speed settings of ``args`` (validated by MPCConfig)."""
     kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
-    for f in ("unroll", "num_warps", "ls_batch"):
-        if getattr(args, f, None) is not None:
-            kw[f] = getattr(args, f)
+    picked = {"unroll": getattr(args, "unroll", None), "num_warps": getattr(args, "num_warps", None),
+              "ls_batch": ls_batch(getattr(args, "ls_batch", None))}
+    kw.update({f: v for f, v in picked.items() if v is not None})
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))

@@ -46,9 +46,10 @@ if os.environ.get("JAXSF_WORKER_CPUS") and hasattr(os, "sched_setaffinity"):
 
 import numpy as np  # noqa: E402
 
-from sims.common import add_solver_options, apply_solver_options, use_all_cpu_cores  # noqa: E402
+from sims.common import add_solver_options, apply_solver_options, gpu_command_buffers, use_all_cpu_cores  # noqa: E402
 
 use_all_cpu_cores()  # before jax is imported
+gpu_command_buffers()
 
 
 def _parse(argv):
@@ -198,6 +199,7 @@ def one_sweep(args, cfg, sweep, out):
     # with workers: the busiest worker's time in its programs' first chunks (compilation + one chunk)
     first_call = res.compile_s if not workers else max(w["first_call_s"] for w in workers)
     meta = {"computed_runs": computed, "wall_s": wall, "first_call_s": first_call, "records_s": None if workers else res.records_s,
+            "chunk_s": None if workers else list(res.chunk_s),
             "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
@@ -213,7 +215,9 @@ def one_sweep(args, cfg, sweep, out):
         meta["device_peak_bytes_in_use"] = max(peaks)
     peak = meta.get("device_peak_bytes_in_use")
     print(f"computed {computed} runs in {wall:.1f} s (first call incl. compilation {first_call:.1f} s"
-          + (f"; {len(workers)} worker processes" if workers else f"; records and traces {res.records_s:.1f} s")
+          + (f"; {len(workers)} worker processes" if workers else f"; records and traces {res.records_s:.1f} s"
+             + (f"; later chunks median {np.median(res.chunk_s):.2f} s, max {max(res.chunk_s):.2f} s"
+                if res.chunk_s else ""))
           + f"; peak host memory per process {meta['host_max_rss_mib']:.0f} MiB)"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())

@@ -30,3 +30,36 @@ def test_solver_options_reach_the_config():
     assert (cfg.mpc.ls_batch, cfg.mpc.kkt_solver, cfg.mpc.num_warps) == (5, "condensed", 2)
     with pytest.raises(ValueError, match="ls_batch"):
         apply_solver_options(default_config(), p.parse_args(["--ls-batch", "13"]))
+
+
+@pytest.mark.parametrize("backend, given, want", [("cpu", None, 1), ("gpu", None, 4), ("gpu", 2, 2), ("cpu", 12, 12)])
+def test_ls_batch_default_follows_the_backend(monkeypatch, backend, given, want):
+    """--ls-batch left out: 4 on a GPU, MPCConfig's 1 elsewhere; a given value is kept."""
+    import argparse
+
+    import jax
+
+    from jaxsf.config import default_config
+    from sims.common import add_solver_options, apply_solver_options
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    p = argparse.ArgumentParser()
+    add_solver_options(p)
+    argv = ["--kkt-solver", "riccati"] + ([] if given is None else ["--ls-batch", str(given)])
+    assert apply_solver_options(default_config(), p.parse_args(argv)).mpc.ls_batch == want
+
+
+def test_gpu_command_buffers_flag(monkeypatch):
+    """The sweep CLI adds the while-loop command-buffer flag to XLA_FLAGS,
+    keeping the other flags, and leaves a user's own choice alone."""
+    from sims.common import gpu_command_buffers
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    gpu_command_buffers()
+    import os
+
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
+                                               "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=")
+    gpu_command_buffers()
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer="
