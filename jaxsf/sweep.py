@@ -179,19 +179,25 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
     multiple of the device count so the batch splits evenly.  With an MJX ray
     sensor each run gets the index of its surface in ``seeds`` (the scene's
     order)."""
-    frame = surface_frame(cfg.surface)
     ray = group.static.sensor != "exact"
     if ray and seeds is None:
         raise ValueError("build_runs needs the scene's seeds for an mjx_ray sensor")
     mixed = group.static.kind == models_mod.MIXED
-    runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
-                         sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None,
-                         model=k.model if mixed else None)
-            for k in group.keys]
-    mult = n_pad_to or _n_devices()
-    while len(runs) % mult:
-        runs.append(runs[-1])
-    return jax.tree.map(lambda *a: jnp.stack(a), *runs)
+    # Built eagerly on the CPU and moved to the default device once: on a GPU
+    # the hundreds of small eager ops per run each compiled and ran as their
+    # own kernel (6.3 s of a 270-run H100 sweep, session 12), and this way
+    # every backend runs on the same surfaces to the bit.
+    with jax.default_device(jax.devices("cpu")[0]):
+        frame = surface_frame(cfg.surface)
+        runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
+                             sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None,
+                             model=k.model if mixed else None)
+                for k in group.keys]
+        mult = n_pad_to or _n_devices()
+        while len(runs) % mult:
+            runs.append(runs[-1])
+        stacked = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *runs)
+    return jax.device_put(stacked)
 
 
 def _sharded(fn):

@@ -43,7 +43,8 @@ def add_solver_options(p) -> None:
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
     p.add_argument("--ls-batch", type=int, default=None,
                    help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
-                        "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only, the same results to the bit)")
+                        "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only: the same step, bit-equal on a CPU; "
+                        "on a GPU the batched trials may round differently)")
 
 
 def kkt_solver(name: str) -> str:
