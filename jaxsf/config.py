@@ -217,8 +217,9 @@ class MPCConfig:
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
     # sequential backtracking, the least work (a CPU's choice: 4 and 12 were
     # 9 % and 32 % slower per step on the 2-core CPU); a GPU pays per kernel
-    # launch and per loop iteration, so several trials in one pass may be
-    # cheaper there (not measured yet).
+    # and per loop trip: on one H100 4 was 5 % faster per interior-point
+    # iteration than 1 and 12 27 % slower (sims.common.ls_batch: the CLI's
+    # GPU default is 4).  max_ls is one pass with no loop.
     ls_batch: int = 1
 
     def __post_init__(self):
