@@ -464,13 +464,17 @@ def _fig4(cfg, key, log, path):
     from jaxsf import kinematics, report
     from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
 
-    sp = make_bspline(key.seed, cfg.surface)
-    fr = surface_frame(cfg.surface)
-    P = jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool)))(
-        jnp.asarray(log.x))
-    h = jax.jit(lambda x, y: jax.vmap(bspline_height, (None, 0, 0))(sp, x.reshape(-1), y.reshape(-1)).reshape(x.shape))
-    report.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
-                title=f"surface {key.seed} and the task-frame path ({key.name})")
+    # On the CPU and jitted: on a GPU the eager vmapped kinematics were
+    # dozens of small device ops, each compiled on its own.
+    with jax.default_device(jax.devices("cpu")[0]):
+        sp = make_bspline(key.seed, cfg.surface)
+        fr = surface_frame(cfg.surface)
+        P = jax.jit(jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool))))(
+            jnp.asarray(log.x))
+        h = jax.jit(lambda x, y: jax.vmap(bspline_height, (None, 0, 0))(sp, x.reshape(-1), y.reshape(-1))
+                    .reshape(x.shape))
+        report.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
+                    title=f"surface {key.seed} and the task-frame path ({key.name})")
 
 
 def roughness_table(per_amp):
