@@ -152,12 +152,12 @@ def test_gpu_checks_script_calls_only_options_that_exist(tmp_path):
     calls = tmp_path / "calls.txt"
     shim = tmp_path / "bin" / "python"
     shim.parent.mkdir()
-    # ls 12 reported faster than ls 1, so the sweeps must get --ls-batch 12.
+    # ls 2 reported faster than ls 4, so the sweeps must get --ls-batch 2.
     shim.write_text("#!/bin/bash\n"
                     f"printf '%q ' \"$@\" >> {shlex.quote(str(calls))}; echo >> {shlex.quote(str(calls))}\n"
                     "case \"$*\" in\n"
-                    " *loop*'--ls-batch 12'*) echo 'loop fused ls12 mixed: 270 runs; 40.00 ms/step';;\n"
-                    " *loop*) echo 'loop fused ls1 mixed: 270 runs; 50.00 ms/step';;\n"
+                    " *loop*'--ls-batch 2'*) echo 'loop fused ls2 mixed: 270 runs; 40.00 ms/step';;\n"
+                    " *loop*) echo 'loop fused ls4 mixed: 270 runs; 50.00 ms/step';;\n"
                     "esac\n")
     shim.chmod(shim.stat().st_mode | stat.S_IEXEC)
     base = tmp_path / "base"
@@ -169,7 +169,7 @@ def test_gpu_checks_script_calls_only_options_that_exist(tmp_path):
     res = subprocess.run(["bash", os.path.join(root, "sims", "gpu_checks.sh")], cwd=root, env=env,
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
-    assert "faster ls_batch: 12" in res.stdout and "] done" in res.stdout
+    assert "faster ls_batch: 2" in res.stdout and "] done" in res.stdout
     lines = [shlex.split(x) for x in calls.read_text().splitlines() if x.strip()]
     mods = {}
     for argv in lines:
@@ -182,4 +182,4 @@ def test_gpu_checks_script_calls_only_options_that_exist(tmp_path):
         args = sweep._parse(argv)
         assert args.chunk == 50 and args.no_progress
     new_sweeps = [a for a in mods["sims.sweep"] if "--ls-batch" in a]
-    assert len(new_sweeps) == 2 and all(a[a.index("--ls-batch") + 1] == "12" for a in new_sweeps)
+    assert len(new_sweeps) == 2 and all(a[a.index("--ls-batch") + 1] == "2" for a in new_sweeps)
