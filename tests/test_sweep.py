@@ -331,6 +331,34 @@ def test_resume_recomputes_nothing_and_is_identical(tmp_path):
         assert abs(a["J"] - b["J"]) <= 1e-6 * b["J"]
 
 
+def test_host_summaries_equal_per_run_summaries_and_chunk_times(tmp_path):
+    """summarize_on_host (one vmapped CPU call over a batch's logs) gives
+    every run's simulation.summarize to 1e-14 relative (the batched reductions
+    may sum in another order: 1 ulp seen in an RMS), counts exactly;
+    build_runs' batch is a
+    device array with each run's surface; run_sweep reports one wall time
+    per chunk after the first."""
+    cfg = _cfg(0.15)
+    sweep = jaxsf.SweepConfig(seeds=(0, 2), models=("quadratic",), horizons=(1, 3))
+    (group,) = sw.plan(sweep, cfg, "pad")
+    runs = sw.build_runs(group, cfg, n_pad_to=1)
+    assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(runs))
+    np.testing.assert_array_equal(np.asarray(runs.horizon), [k.horizon for k in group.keys])
+    _, (logs,) = sw.make_advance((group,), 15, lanes=1)((runs,), sw.make_init((group,), 1)((runs,)))
+    logs = jax.tree.map(np.asarray, logs)
+    batch = sw.summarize_on_host(logs)
+    for i in range(len(group.keys)):
+        one = sim.summarize(jax.tree.map(lambda a: a[i], logs))
+        for f in one._fields:
+            want = np.asarray(getattr(one, f))
+            if want.dtype.kind == "f":
+                np.testing.assert_allclose(getattr(batch, f)[i], want, rtol=1e-14, atol=0, err_msg=f)
+            else:
+                np.testing.assert_array_equal(getattr(batch, f)[i], want, err_msg=f)
+    res = sw.run_sweep(sweep, cfg, str(tmp_path), chunk_steps=5, progress=False)
+    assert len(res.chunk_s) == cfg.sim.n_steps // 5 - 1 and all(t > 0 for t in res.chunk_s)
+
+
 def test_validate_record_rejects_garbage():
     with pytest.raises(ValueError):
         sw.validate_record([1, 2])
