@@ -425,8 +425,9 @@ def _backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
     step is taken anyway: the fraction-to-boundary rule keeps it interior).
     ``width`` (static) trials are evaluated side by side per loop iteration
     (vmapped), so the result does not depend on it; a power-of-two scale
-    makes alpha exact.  ``width == max_ls`` is one pass and no loop.  ``skip``: a problem whose step is discarded (it has
-    finished and is in the loop only for its batch) evaluates no trial.
+    makes alpha exact; ``width == max_ls`` is one pass and no loop.
+    ``skip``: a problem whose step is discarded (it has finished and is in
+    the loop only for its batch) evaluates no trial.
     """
     scale = jnp.asarray([0.5 ** k for k in range(max_ls + width)])
     offsets = jnp.arange(width)

@@ -187,7 +187,7 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
     # the hundreds of small eager ops per run each compiled and ran as their
     # own kernel (6.3 s of a 270-run H100 sweep, session 12), and this way
     # every backend runs on the same surfaces to the bit.
-    with jax.default_device(jax.devices("cpu")[0]):
+    with on_host():
         frame = surface_frame(cfg.surface)
         runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
                              sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None,
@@ -196,8 +196,15 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
         mult = n_pad_to or _n_devices()
         while len(runs) % mult:
             runs.append(runs[-1])
-        stacked = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *runs)
+        stacked = jax.tree.map(lambda *a: np.stack(a), *runs)
     return jax.device_put(stacked)
+
+
+def on_host():
+    """Context in which eager JAX ops and jit calls run on the CPU: small
+    host-side work (building runs, summaries, figures) that on a GPU would
+    be many tiny kernels, each compiled on its own."""
+    return jax.default_device(jax.devices("cpu")[0])
 
 
 def _sharded(fn):
@@ -657,6 +664,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                   mixed=mixed) if len(done) < len(keys) else []
     t0 = time.perf_counter()
     compile_s = records_s = 0.0
+    chunk_s = []
     computed = 0
     if groups:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
@@ -681,7 +689,6 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         bar = tqdm(total=n_steps, initial=steps_done, desc=f"sweep ({sum(len(g.keys) for g in groups)} runs)",
                    unit="step", disable=not progress)
         n_chunks = 0
-        chunk_s = []
         n_todo = (n_steps - steps_done) // chunk
         if max_chunks is not None:
             n_todo = min(n_todo, max_chunks)
@@ -728,12 +735,10 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             os.unlink(ck_path)
         records_s = time.perf_counter() - t_rec
     return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems,
-                       records_s, tuple(chunk_s) if groups else ())
+                       records_s, tuple(chunk_s))
 
 
-@functools.lru_cache(maxsize=None)
-def _summarize_batch():
-    return jax.jit(jax.vmap(sim.summarize))
+_summarize_batch = jax.jit(jax.vmap(sim.summarize))
 
 
 def summarize_on_host(logs) -> sim.RunSummary:
@@ -746,8 +751,8 @@ def summarize_on_host(logs) -> sim.RunSummary:
     a 270-run sweep on one H100, session 12), on the CPU in one call it is
     one small program.
     """
-    with jax.default_device(jax.devices("cpu")[0]):
-        return jax.tree.map(np.asarray, _summarize_batch()(logs))
+    with on_host():
+        return jax.tree.map(np.asarray, _summarize_batch(logs))
 
 
 def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):

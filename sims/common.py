@@ -22,8 +22,8 @@ def gpu_command_buffers() -> None:
     buffers, so a loop trip no longer returns to the host for its condition
     (the solver's interior-point and line-search loops, the estimator's
     Levenberg-Marquardt loop).  One H100, session 12, the sweep's program
-    (``sims.profile_gpu loop --models mixed``): 42.45 against 44.63 ms per
-    step (docs/results/h100_session12).  Must run before jax starts its
+    (``sims.profile_gpu loop --models mixed``): 1.778 against 1.869 ms per
+    interior-point iteration (docs/results/h100_session12).  Must run before jax starts its
     backend; kept out if XLA_FLAGS already sets the option; XLA:CPU
     ignores it."""
     flags = os.environ.get("XLA_FLAGS", "")
@@ -65,8 +65,9 @@ def kkt_solver(name: str) -> str:
 
 def ls_batch(value):
     """Resolve the --ls-batch default (None) for the default JAX backend: 4
-    on a GPU (one H100, session 12, the sweep's program: 42.41 ms per step
-    against 44.63 with 1 and 56.82 with 12; docs/results/h100_session12),
+    on a GPU (one H100, session 12, the sweep's program: 1.776 ms per
+    interior-point iteration against 1.869 with 1 and 2.379 with 12;
+    docs/results/h100_session12),
     else None (MPCConfig's 1: on the 2-core CPU 4 and 12 were 9 % and 32 %
     slower per step)."""
     if value is not None:

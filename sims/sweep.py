@@ -463,10 +463,11 @@ def _fig4(cfg, key, log, path):
 
     from jaxsf import kinematics, report
     from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
+    from jaxsf.sweep import on_host
 
     # On the CPU and jitted: on a GPU the eager vmapped kinematics were
     # dozens of small device ops, each compiled on its own.
-    with jax.default_device(jax.devices("cpu")[0]):
+    with on_host():
         sp = make_bspline(key.seed, cfg.surface)
         fr = surface_frame(cfg.surface)
         P = jax.jit(jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool))))(

@@ -335,9 +335,8 @@ def test_host_summaries_equal_per_run_summaries_and_chunk_times(tmp_path):
     """summarize_on_host (one vmapped CPU call over a batch's logs) gives
     every run's simulation.summarize to 1e-14 relative (the batched reductions
     may sum in another order: 1 ulp seen in an RMS), counts exactly;
-    build_runs' batch is a
-    device array with each run's surface; run_sweep reports one wall time
-    per chunk after the first."""
+    build_runs' batch is device arrays with each run's horizon; run_sweep
+    reports one wall time per chunk after the first."""
     cfg = _cfg(0.15)
     sweep = jaxsf.SweepConfig(seeds=(0, 2), models=("quadratic",), horizons=(1, 3))
     (group,) = sw.plan(sweep, cfg, "pad")
