@@ -147,12 +147,125 @@ def _kernel(*refs, n: int, barrier, ragged: bool):
     jax.lax.fori_loop(0, n, fwd, jnp.zeros((NXP,), A.dtype))
 
 
+def _tr(M, eye):
+    """M^T of a square block, as M^T I summed over rows (the "dense"
+    layout's way, kept there bit for bit)."""
+    return _tmm(M, eye)
+
+
+def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
+    """The recursion of :func:`_kernel` on 8 x 8 blocks (position and
+    velocity halves of the state, each 6 padded to 8; the input 6 padded to
+    8), with A = [[I, dt I], [0, I]] and B = [[h I], [dt I]] applied as the
+    block sums of :func:`jaxsf.solver.riccati_solve` instead of 16 x 16
+    products: the only products left are G^T K (four 8 x 8 x 8) and the
+    per-stage work is about a fifth of the dense layout's.
+
+    Q (N, 4, 8, 8) holds the blocks (qq, qv, vq, vv) of Q_k, q (N, 2, 8) the
+    halves of q_k; outputs dU (N, 8), dX (N, 2, 8), K (N, 2, 8, 8) the
+    gains' column blocks (on q and on qd), kff (N, 8).
+    """
+    Q_ref, q_ref, R_ref, r_ref = refs[:4]
+    dU_ref, dX_ref, K_ref, kff_ref = refs[-4:]
+    h = 0.5 * dt * dt
+    ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
+    cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
+    iu = jax.lax.broadcasted_iota(jnp.int32, (NUP,), 0)
+    eye = (ru == cu).astype(Q_ref.dtype)
+
+    def sym(Pqq, Pqv, Pvq, Pvv):  # 0.5 (P + P^T) blockwise; the vq block is exactly the qv block's transpose
+        Sqv = 0.5 * (Pqv + _tr(Pvq, eye))
+        return 0.5 * (Pqq + _tr(Pqq, eye)), Sqv, _tr(Sqv, eye), 0.5 * (Pvv + _tr(Pvv, eye))
+
+    na = refs[4][0] if ragged else n
+
+    def back(i, carry):
+        (Pqq, Pqv, Pvq, Pvv), (pq, pv) = carry
+        k = na - 1 - i
+        Rk, rk = R_ref[k], r_ref[k]
+        km = jnp.maximum(k - 1, 0)  # the stage cost paired with u_k is that of x_k (none for x_0)
+        Qs = [jnp.where(k > 0, Q_ref[km, b], 0.0) for b in range(4)]
+        qq, qv = (jnp.where(k > 0, q_ref[km, b], 0.0) for b in range(2))
+        Bq = h * Pqq + dt * Pvq  # B^T P, column blocks on q and qd
+        Bv = h * Pqv + dt * Pvv
+        H = h * Bq + dt * Bv + jnp.where(ru == cu, Rk[None, :], 0.0)  # B^T P B + diag(R)
+        Gq, Gv = Bq, dt * Bq + Bv  # B^T P A
+        g = rk + h * pq + dt * pv  # r + B^T p
+        Gq0, Gv0 = Gq, Gv
+        # Gauss-Jordan on [H | Gq Gv g] over the 6 real pivots (the padding
+        # block of H is the identity with zero coupling: already reduced).
+        for j in range(NU):
+            hrow = jnp.sum(jnp.where(ru == j, H, 0.0), axis=0)
+            piv = jnp.sum(jnp.where(iu == j, hrow, 0.0))
+            inv = jnp.where(piv > 0.0, 1.0 / piv, jnp.nan)
+            hrow = hrow * inv
+            gq_row = jnp.sum(jnp.where(ru == j, Gq, 0.0), axis=0) * inv
+            gv_row = jnp.sum(jnp.where(ru == j, Gv, 0.0), axis=0) * inv
+            gj = jnp.sum(jnp.where(iu == j, g, 0.0)) * inv
+            hcol = jnp.sum(jnp.where(cu == j, H, 0.0), axis=1)
+            H = jnp.where(ru == j, hrow[None, :], H - hcol[:, None] * hrow[None, :])
+            Gq = jnp.where(ru == j, gq_row[None, :], Gq - hcol[:, None] * gq_row[None, :])
+            Gv = jnp.where(ru == j, gv_row[None, :], Gv - hcol[:, None] * gv_row[None, :])
+            g = jnp.where(iu == j, gj, g - hcol * gj)
+        Kq, Kv, kff = -Gq, -Gv, -g
+        K_ref[k, 0] = Kq
+        K_ref[k, 1] = Kv
+        kff_ref[k] = kff
+        # Q + A^T P A + G^T K, A^T P A by blocks (A^T P: rows [P_q, dt P_q + P_v]; then
+        # columns likewise).
+        Mvq = dt * Pqq + Pvq
+        Mvv = dt * Pqv + Pvv
+        Pn = sym(Qs[0] + Pqq + _tmm(Gq0, Kq), Qs[1] + (dt * Pqq + Pqv) + _tmm(Gq0, Kv),
+                 Qs[2] + Mvq + _tmm(Gv0, Kq), Qs[3] + (dt * Mvq + Mvv) + _tmm(Gv0, Kv))
+        pn = (qq + pq + _tmv(Gq0, kff), qv + (dt * pq + pv) + _tmv(Gv0, kff))  # q + A^T p + G^T kff
+        return Pn, pn
+
+    P0 = tuple(Q_ref[na - 1, b] for b in range(4))
+    if ragged:  # see _kernel: the padded sweep reaches the last active stage with P symmetrised
+        S0 = sym(*P0)
+        P0 = tuple(jnp.where(na < n, s, p) for s, p in zip(S0, P0))
+    jax.lax.fori_loop(0, na, back, (P0, (q_ref[na - 1, 0], q_ref[na - 1, 1])))
+    barrier()  # the forward pass reads gains other threads wrote
+
+    def fwd(k, dx):
+        dq, dv = dx
+        du = _mv(K_ref[k, 0], dq) + _mv(K_ref[k, 1], dv) + kff_ref[k]
+        if ragged:  # padding stages: no gains were written, the step is zero
+            du = jnp.where(k < na, du, 0.0)
+        dqn = dq + dt * dv + h * du  # A dx + B du
+        dvn = dv + dt * du
+        dU_ref[k] = du
+        dX_ref[k, 0] = dqn
+        dX_ref[k, 1] = dvn
+        return dqn, dvn
+
+    z = jnp.zeros((NUP,), Q_ref.dtype)
+    jax.lax.fori_loop(0, n, fwd, (z, z))
+
+
+def _blocks(Q, q, R, r):
+    """The blocked kernel's inputs: Q (N, 12, 12) -> (N, 4, 8, 8) blocks
+    (qq, qv, vq, vv), q (N, 12) -> (N, 2, 8), R and r padded to 8 (R = 1,
+    r = 0 on the padding: its gains and steps are exactly zero)."""
+    N = R.shape[0]
+    Q5 = Q.reshape(N, 2, NU, 2, NU)
+    Qb = jnp.pad(Q5, ((0, 0), (0, 0), (0, NUP - NU), (0, 0), (0, NUP - NU))).transpose(0, 1, 3, 2, 4)
+    qb = jnp.pad(q.reshape(N, 2, NU), ((0, 0), (0, 0), (0, NUP - NU)))
+    Rp = jnp.pad(R, ((0, 0), (0, NUP - NU)), constant_values=1.0)
+    rp = jnp.pad(r, ((0, 0), (0, NUP - NU)))
+    return Qb.reshape(N, 4, NUP, NUP), qb, Rp, rp
+
+
 def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret"))
-def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None):
+LAYOUTS = ("blocked", "dense")
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret", "layout"))
+def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None,
+                        layout: str = "blocked"):
     """The barrier QP of :func:`jaxsf.solver.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 
@@ -166,17 +279,17 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     backward sweep then visits only the active stages (in a batch of mixed
     horizons, a program's work is its own horizon's, not the longest); the
     answer is the padded sweep's to the bit.
+    ``layout`` (static): "blocked" (:func:`_kernel_blocked`, 8 x 8 blocks
+    and the dynamics' structure) or "dense" (:func:`_kernel`, 16 x 16
+    products with A and B); the same recursion, round-off apart.
     Returns dU (N, 6), dX (N, 12).
     """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     N = R.shape[0]
     if interpret is None:
         interpret = not _on_gpu()
     f64 = Q.dtype
-    Qp = jnp.zeros((N, NXP, NXP), f64).at[:, :NX, :NX].set(Q)
-    qp = jnp.zeros((N, NXP), f64).at[:, :NX].set(q)
-    Rp = jnp.ones((N, NUP), f64).at[:, :NU].set(R)
-    rp = jnp.zeros((N, NUP), f64).at[:, :NU].set(r)
-    mats = _matrices(dt, f64)
     if interpret:
         barrier = lambda: None  # noqa: E731  (sequential semantics)
         params = {}
@@ -185,10 +298,22 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
 
         barrier = pltriton.debug_barrier
         params = {"compiler_params": pltriton.CompilerParams(num_warps=num_warps, num_stages=1)}
-    out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, NXP), f64),
-                 jax.ShapeDtypeStruct((N, NUP, NXP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
     ragged = n_active is not None
     extra = (jnp.clip(jnp.asarray(n_active, jnp.int32), 1, N).reshape(1),) if ragged else ()
+    if layout == "blocked":
+        out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, 2, NUP), f64),
+                     jax.ShapeDtypeStruct((N, 2, NUP, NUP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
+        dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel_blocked, n=N, dt=dt, barrier=barrier, ragged=ragged),
+                                      out_shape=out_shape, interpret=interpret, name="jaxsf_riccati",
+                                      **params)(*_blocks(Q, q, R, r), *extra)
+        return dU[:, :NU], dX[:, :, :NU].reshape(N, NX)
+    Qp = jnp.zeros((N, NXP, NXP), f64).at[:, :NX, :NX].set(Q)
+    qp = jnp.zeros((N, NXP), f64).at[:, :NX].set(q)
+    Rp = jnp.ones((N, NUP), f64).at[:, :NU].set(R)
+    rp = jnp.zeros((N, NUP), f64).at[:, :NU].set(r)
+    mats = _matrices(dt, f64)
+    out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, NXP), f64),
+                 jax.ShapeDtypeStruct((N, NUP, NXP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
     dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel, n=N, barrier=barrier, ragged=ragged),
                                   out_shape=out_shape, interpret=interpret, name="jaxsf_riccati",
                                   **params)(*mats, Qp, qp, Rp, rp, *extra)

@@ -253,39 +253,43 @@ def fused(batch: int = 270, N: int = 50):
     q, r = jax.random.normal(k2, (batch, N, 12)), jax.random.normal(k4, (batch, N, 6))
     R = 0.5 + jax.random.uniform(k3, (batch, N, 6))
     ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
-    line = f"micro fused B={batch} N={N}:"
-    best = (float("inf"), None)
-    for w in (1, 2, 4, 8):
-        f = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a, num_warps=w)))
-        try:
-            got = f(Q, q, R, r)
-            err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
-            ms = _median_ms(f, Q, q, R, r)
-            line += f" warps {w} {ms:.3f} ms (rel diff {err:.1e});"
-            if err <= 1e-10:
-                best = min(best, (ms, w))
-        except Exception as exc:  # a Triton lowering failure is a result here, not a crash
-            line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
-    print(line, flush=True)
-    print(f"micro fused best_warps {best[1]}", flush=True)
-    # The sweep's batch: 30 problems of each of its 9 horizons, padded to N
-    # (as jaxsf.solver pads), swept padded and ragged (n_active).
+    from jaxsf.riccati_kernel import LAYOUTS
     from jaxsf.config import SweepConfig
 
+    # The sweep's batch: 30 problems of each of its 9 horizons, padded to N
+    # (as jaxsf.solver pads), swept padded and ragged (n_active).
     hs = SweepConfig().horizons
     n_act = jnp.asarray([hs[i % len(hs)] for i in range(batch)])
     act = (jnp.arange(N)[None, :] < n_act[:, None])
     Qm, qm = jnp.where(act[..., None, None], Q, 0.0), jnp.where(act[..., None], q, 0.0)
     Rm, rm = jnp.where(act[..., None], R, 1.0), jnp.where(act[..., None], r, 0.0)
-    w = best[1] or 2
-    fp = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, num_warps=w)))
-    fr = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], num_warps=w, n_active=a[4])))
-    try:
-        same = all(bool(jnp.all(a == b)) for a, b in zip(fp(Qm, qm, Rm, rm), fr(Qm, qm, Rm, rm, n_act)))
-        print(f"micro fused horizons {hs} x {batch // len(hs)}, warps {w}: padded {_median_ms(fp, Qm, qm, Rm, rm):.3f} ms;"
-              f" ragged {_median_ms(fr, Qm, qm, Rm, rm, n_act):.3f} ms; bitwise equal {same}", flush=True)
-    except Exception as exc:  # noqa: BLE001
-        print(f"micro fused ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
+    for lay in LAYOUTS:
+        line = f"micro fused {lay} B={batch} N={N}:"
+        best = (float("inf"), None)
+        for w in (1, 2, 4, 8):
+            f = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a, num_warps=w, layout=lay)))
+            try:
+                got = f(Q, q, R, r)
+                err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
+                ms = _median_ms(f, Q, q, R, r)
+                line += f" warps {w} {ms:.3f} ms (rel diff {err:.1e});"
+                if err <= 1e-10:
+                    best = min(best, (ms, w))
+            except Exception as exc:  # a Triton lowering failure is a result here, not a crash
+                line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
+        print(line, flush=True)
+        print(f"micro fused {lay} best_warps {best[1]}", flush=True)
+        w = best[1] or 2
+        fp = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a, num_warps=w, layout=lay)))
+        fr = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a[:4], num_warps=w, n_active=a[4],
+                                                                          layout=lay)))
+        try:
+            same = all(bool(jnp.all(a == b)) for a, b in zip(fp(Qm, qm, Rm, rm), fr(Qm, qm, Rm, rm, n_act)))
+            print(f"micro fused {lay} horizons {hs} x {batch // len(hs)}, warps {w}: padded "
+                  f"{_median_ms(fp, Qm, qm, Rm, rm):.3f} ms; ragged {_median_ms(fr, Qm, qm, Rm, rm, n_act):.3f} ms; "
+                  f"bitwise equal {same}", flush=True)
+        except Exception as exc:  # noqa: BLE001
+            print(f"micro fused {lay} ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
 
 
 def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0, seeds=None):

@@ -560,25 +560,26 @@ def test_condensed_solve_equals_riccati(n):
     assert not np.all(np.isfinite(np.asarray(solver.condensed_solve(0.01, *bad)[0])))
 
 
+@pytest.mark.parametrize("layout", ["blocked", "dense"])
 @pytest.mark.parametrize("n", [1, 2, 9, 50])
-def test_fused_riccati_kernel_equals_riccati(n):
+def test_fused_riccati_kernel_equals_riccati(n, layout):
     """The fused Riccati kernel (jaxsf.riccati_kernel, Pallas; interpreted off
-    a GPU), vmapped over a batch of 3 as the sweep runs it, gives the steps of
-    riccati_solve to 1e-10 relative on random SPD LQ problems, and a
-    non-finite step when the reduced Hessian is indefinite."""
+    a GPU) in either layout, vmapped over a batch of 3 as the sweep runs it,
+    gives the steps of riccati_solve to 1e-10 relative on random SPD LQ
+    problems, and a non-finite step when the reduced Hessian is indefinite."""
     from jaxsf.riccati_kernel import riccati_solve_fused
 
     rng = np.random.default_rng(23 + n)
     probs = [_random_lq(rng, n) for _ in range(3)]
     Q, q, R, r = (jnp.stack(a) for a in zip(*probs))
     ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
-    got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
+    got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, layout=layout)))(Q, q, R, r)
     for a, b in zip(ref, got):
         a, b = np.asarray(a), np.asarray(b)
         assert a.shape == b.shape
         assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))
     bad = _random_lq(np.random.default_rng(3), n, indefinite=True)
-    assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad)[0])))
+    assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad, layout=layout)[0])))
 
 
 def _padded_lq(rng, n, N):
@@ -589,8 +590,9 @@ def _padded_lq(rng, n, N):
     return (pad(Q, 0.0), pad(q, 0.0), pad(R, 1.0), pad(r, 0.0)), (Q, q, R, r)
 
 
-def test_fused_riccati_kernel_ragged_equals_padded():
-    """With n_active the fused kernel sweeps only the active stages of each
+@pytest.mark.parametrize("layout", ["blocked", "dense"])
+def test_fused_riccati_kernel_ragged_equals_padded(layout):
+    """With n_active the fused kernel (either layout) sweeps only the active stages of each
     problem of a mixed-horizon batch (n = 1, 7, 50 of N = 50): dU and dX are
     those of the padded sweep to the bit, and the active part equals
     riccati_solve of the unpadded problem to 1e-10 relative."""
@@ -601,8 +603,9 @@ def test_fused_riccati_kernel_ragged_equals_padded():
     probs = [_padded_lq(rng, n, N) for n in ns]
     Q, q, R, r = (jnp.stack(a) for a in zip(*[p for p, _ in probs]))
     nact = jnp.asarray(ns)
-    padded = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
-    ragged = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], n_active=a[4])))(Q, q, R, r, nact)
+    padded = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, layout=layout)))(Q, q, R, r)
+    ragged = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], n_active=a[4], layout=layout)))(
+        Q, q, R, r, nact)
     for a, b in zip(padded, ragged):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for i, (n, (_, own)) in enumerate(zip(ns, probs)):
@@ -613,8 +616,9 @@ def test_fused_riccati_kernel_ragged_equals_padded():
         assert np.all(np.asarray(ragged[0])[i, n:] == 0.0)
 
 
+@pytest.mark.parametrize("layout", ["blocked", "dense"])
 @pytest.mark.parametrize("ragged", [False, True])
-def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged):
+def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged, layout):
     """Without a GPU: the vmapped kernel, padded or ragged (n_active), lowers for CUDA (Pallas -> Triton IR,
     where unsupported ops or non-power-of-two blocks fail) to exactly one
     Triton custom call whose grid is the batch.  Compiling that IR to PTX
@@ -627,7 +631,7 @@ def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged):
     args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)),
             jnp.asarray([1, 2, 30, 50]))
     f = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], num_warps=2, interpret=False,
-                                                        n_active=a[4] if ragged else None)))
+                                                        n_active=a[4] if ragged else None, layout=layout)))
     txt = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     calls = re.findall(r"custom_call @__gpu\$xla\.gpu\.triton", txt)
     assert len(calls) == 1, txt[:2000]
