@@ -619,7 +619,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
               save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact",
               lanes: int | None = None, checkpoint: str = "checkpoint.npz",
-              mixed: bool | None = None) -> SweepResult:
+              mixed: bool | None = None, program_cache: str | None = None) -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -635,6 +635,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     processes sharing an ``out_dir`` each use their own).  ``mixed``: one
     program for all models per horizon set (see :func:`plan`); None:
     :func:`default_mixed`.  Results do not depend on it beyond round-off.
+    ``program_cache``: folder of exported (traced) programs, see
+    :func:`jaxsf.export_cache.cached_program`; None: trace every time.
     """
     import time
 
@@ -672,7 +674,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         ck_fp = config_fingerprint(cfg, plant, repr([g.keys for g in groups]) + strategy + str(chunk)
                                    + f"lanes{lanes}mixed{mixed}")
         t_c = time.perf_counter()
-        states, adv_fn, logs_shape = _programs(tuple(groups), runs, chunk, lanes)
+        states, adv_fn, logs_shape, notes = _programs(tuple(groups), runs, chunk, lanes, program_cache)
+        store.problems.extend(notes)
         logs = None
         steps_done = 0
         meta = peek_checkpoint(ck_path)
@@ -755,27 +758,47 @@ def summarize_on_host(logs) -> sim.RunSummary:
         return jax.tree.map(np.asarray, _summarize_batch(logs))
 
 
-def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int):
+def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int, program_cache: str | None = None):
     """One program per group (init and advance), each jitted on its own.
 
     Returns (initial states per group, advance(runs, states) -> (states,
-    logs) over all groups, shapes of one chunk's logs).  Groups are
+    logs) over all groups, shapes of one chunk's logs, problems: a list of
+    notes).  Groups are
     independent, so separate programs give the same results as one program
     holding all of them, without one large module to compile (27 groups in
     one module: XLA:CPU warned "very slow compile").  Compilation happens at
-    each program's first call.
+    each program's first call.  ``program_cache``: a folder of exported
+    programs (:func:`jaxsf.export_cache.cached_program`): traced once, later
+    loaded instead of traced; None: traced every time.  The start programs
+    go through it when they are one jitted program (``lanes`` = 0).
     """
-    inits = [make_init((g,), lanes) for g in groups]
-    advs = [make_advance((g,), chunk, lanes) for g in groups]
+    from jaxsf.export_cache import cached_program
+
+    problems = []
+    inits, advs = [], []
+    for g, r in zip(groups, runs):
+        sk = repr((g.static, chunk, lanes))
+        f_init = make_init((g,), lanes)
+        if not lanes:
+            p = cached_program(f_init, ((r,),), "init", sk, program_cache)
+            problems += [p.problem] if p.problem else []
+            f_init = p.call
+        inits.append(f_init)
     states = tuple(f((r,))[0] for f, r in zip(inits, runs))
-    logs_shape = tuple(jax.eval_shape(f, (r,), (s,))[1][0] for f, r, s in zip(advs, runs, states))
+    logs_shape = []
+    for g, r, s in zip(groups, runs, states):
+        p = cached_program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", repr((g.static, chunk, lanes)),
+                           program_cache)
+        problems += [p.problem] if p.problem else []
+        advs.append(p.call)
+        logs_shape.append(p.out_shapes[1][0])
 
     def advance(runs, states):
         out = [f((r,), (s,)) for f, r, s in zip(advs, runs, states)]
         return tuple(o[0][0] for o in out), tuple(o[1][0] for o in out)
 
     jax.block_until_ready(states)
-    return states, advance, logs_shape
+    return states, advance, tuple(logs_shape), problems
 
 
 def peek_checkpoint(path: str):

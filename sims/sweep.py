@@ -1,7 +1,9 @@
 """The 270-run sweep (SPEC "The sweep"): ``python -m sims.sweep [--quick] [--out DIR]``.
 
 Writes DIR/results.csv, DIR/results.json, DIR/fig4.png, DIR/fig5.png,
-DIR/fig6.png, DIR/trace_<run>.png and prints the paper's claims table.
+DIR/fig6.png, DIR/trace_<run>.png and prints the paper's claims table; the
+figures are drawn by processes started before the sweep computes on a GPU or
+a CPU of >= 8 cores (``--figure-workers``, :mod:`sims.figures`).
 Finished runs live under DIR/runs (one JSON + one NPZ each); an interrupted
 sweep resumes from DIR/checkpoint.npz when rerun with the same command.
 
@@ -90,11 +92,16 @@ def _parse(argv):
     p.add_argument("--no-pin", dest="pin", action="store_false",
                    help="do not pin worker processes to their own cores (default: pinned, see worker_cpus)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # internal: "i/K OUT AMPLITUDE"
+    p.add_argument("--figure-workers", type=int, default=None,
+                   help="processes drawing the figures, started before the sweep computes (0: drawn in this "
+                        "process; default: 4 on a GPU or a CPU of >= 8 cores, else 0)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.argv = list(argv)
     if args.workers is not None and args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")
+    if args.figure_workers is not None and args.figure_workers < 0:
+        p.error(f"--figure-workers must be >= 0, got {args.figure_workers}")
     return args
 
 
@@ -169,10 +176,28 @@ def _execution(args, sweep):
 
 
 def one_sweep(args, cfg, sweep, out):
+    """Run (or resume) one sweep into ``out`` and post-process it
+    (results.csv/json, claims.json, the figures, the claims table printed);
+    returns (records, claims rows).
+
+    The figures are drawn by a :class:`sims.figures.FigurePool` made before
+    the sweep computes (``--figure-workers``; by default processes on a GPU
+    or a CPU of >= 8 cores, this process otherwise), so its processes have
+    imported matplotlib and jaxsf by the time the records are in; it is shut
+    down when this returns or raises."""
+    from sims.figures import FigurePool, figure_workers
+
+    with FigurePool(figure_workers(args.figure_workers)) as figures:
+        return _one_sweep(args, cfg, sweep, out, figures)
+
+
+def _one_sweep(args, cfg, sweep, out, figures):
     from jaxsf import report
     from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                              run_sweep, sweep_tasks)
     import jax
+
+    from sims.figures import sweep_figures
 
     report.ensure_dir(out)
     plant = _plant_name(args.plant)
@@ -190,7 +215,9 @@ def one_sweep(args, cfg, sweep, out):
         workers = run_workers(args, out, cfg, sweep, n_workers, not args.no_progress, plant, sensor)
     t_w = time.perf_counter() - t_w
     res = run_sweep(sweep, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant,
-                    progress=not args.no_progress, sensor=sensor, lanes=lanes, mixed=mixed)
+                    progress=not args.no_progress, sensor=sensor, lanes=lanes, mixed=mixed,
+                    program_cache=program_cache_dir())
+    t_post = time.perf_counter()
     for p in res.problems:
         print("note:", p)
     records = res.records
@@ -225,8 +252,6 @@ def one_sweep(args, cfg, sweep, out):
     timing = load_timing(args.bench or os.path.join(out, "bench_mpc.json"))
     rows = report.claims(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
     atomic_write_json(os.path.join(out, "claims.json"), rows)
-    report.fig5(records, os.path.join(out, "fig5.png"))
-    report.fig6(timing, os.path.join(out, "fig6.png"))
     store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
     first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
     key = first
@@ -234,10 +259,9 @@ def one_sweep(args, cfg, sweep, out):
         m, n, s = args.trace.rsplit("_", 2)
         key = RunKey(int(s.lstrip("s")), m, int(n.lstrip("N")))
     log = store.load_trace(key)
-    if log is not None:
-        _fig4(cfg, key, log, os.path.join(out, "fig4.png"))
-        report.trace_figure(log, os.path.join(out, f"trace_{key.name}.png"), title=key.name,
-                            u_max=cfg.robot.u_max, qd_max=cfg.robot.qd_max, dt=cfg.sim.dt)
+    n_proc = figures.render(sweep_figures(out, records, timing, cfg, key, log))
+    print(f"post-processing {time.perf_counter() - t_post:.1f} s (figures in "
+          + (f"{n_proc} process{'es' if n_proc > 1 else ''})" if n_proc else "this process)"))
     print()
     print(report.claims_table(rows))
     return records, rows
@@ -439,7 +463,8 @@ def worker_main(args) -> int:
         except FileExistsError:
             continue
         res = run_sweep(task, cfg, out, strategy=strategy, chunk_steps=args.chunk, plant=plant, progress=False,
-                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_{name}.npz", mixed=mixed)
+                        sensor=sensor, lanes=lanes, checkpoint=f"checkpoint_{name}.npz", mixed=mixed,
+                        program_cache=program_cache_dir())
         for p in res.problems:
             print("note:", p)
         tasks.append({"models": list(task.models), "horizons": list(task.horizons), "computed": res.computed,
@@ -455,27 +480,6 @@ def worker_main(args) -> int:
                        "device_peak_bytes_in_use": report.device_memory().get("peak_bytes_in_use"),
                        "first_call_s": sum(t["first_call_s"] for t in tasks), "tasks": tasks})
     return 0
-
-
-def _fig4(cfg, key, log, path):
-    import jax
-    import jax.numpy as jnp
-
-    from jaxsf import kinematics, report
-    from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
-    from jaxsf.sweep import on_host
-
-    # On the CPU and jitted: on a GPU the eager vmapped kinematics were
-    # dozens of small device ops, each compiled on its own.
-    with on_host():
-        sp = make_bspline(key.seed, cfg.surface)
-        fr = surface_frame(cfg.surface)
-        P = jax.jit(jax.vmap(lambda x: fr.to_surface_point(kinematics.task_position(x[:6], cfg.robot, cfg.tool))))(
-            jnp.asarray(log.x))
-        h = jax.jit(lambda x, y: jax.vmap(bspline_height, (None, 0, 0))(sp, x.reshape(-1), y.reshape(-1))
-                    .reshape(x.shape))
-        report.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
-                    title=f"surface {key.seed} and the task-frame path ({key.name})")
 
 
 def roughness_table(per_amp):
@@ -497,10 +501,23 @@ def roughness_table(per_amp):
     return "\n".join(lines)
 
 
+def _cache_dir() -> str:
+    return os.environ.get("JAXSF_JAX_CACHE_DIR", os.path.expanduser("~/.cache/jaxsf/jax"))
+
+
+def program_cache_dir():
+    """Folder of the exported (traced) programs (:mod:`jaxsf.export_cache`):
+    ``exported/`` in the compilation cache's folder; None when that cache is
+    disabled (JAXSF_JAX_CACHE_DIR empty)."""
+    d = _cache_dir()
+    return os.path.join(d, "exported") if d else None
+
+
 def _enable_compile_cache():
     """Persistent XLA compilation cache (JAXSF_JAX_CACHE_DIR, default
-    ~/.cache/jaxsf/jax; empty disables): a resumed sweep skips the compile."""
-    d = os.environ.get("JAXSF_JAX_CACHE_DIR", os.path.expanduser("~/.cache/jaxsf/jax"))
+    ~/.cache/jaxsf/jax; empty disables): a resumed sweep skips the compile.
+    The traced programs are kept beside it (:func:`program_cache_dir`)."""
+    d = _cache_dir()
     if d:
         import jax
 
