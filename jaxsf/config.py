@@ -212,6 +212,11 @@ class MPCConfig:
     kkt_solver: str = "riccati"
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2
+    # Data layout of the "fused" kernel (jaxsf.riccati_kernel.LAYOUTS):
+    # "blocked" (8 x 8 position/velocity blocks, the dynamics applied as
+    # block sums) or "dense" (16 x 16 products with A and B).  Speed and
+    # round-off only.
+    riccati_layout: str = "blocked"
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
@@ -230,6 +235,8 @@ class MPCConfig:
         _int_in("num_warps", self.num_warps, 1, 8)
         if self.num_warps not in (1, 2, 4, 8):  # an int by now: Triton takes powers of two
             raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
+        if not isinstance(self.riccati_layout, str) or self.riccati_layout not in ("blocked", "dense"):
+            raise ValueError(f"riccati_layout must be 'blocked' or 'dense', got {self.riccati_layout!r}")
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
         _positive("obj_scale", self.obj_scale, upper=1e12)

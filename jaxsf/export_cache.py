@@ -113,13 +113,24 @@ class Program(NamedTuple):
 
 def _wrap(exported, in_tree, out_tree) -> Callable:
     run = jax.jit(exported.call)
+    device = jax.devices()[0]
 
     def call(*args):
         leaves, tree = jax.tree.flatten(args)
         if tree != in_tree:
             raise ValueError(f"cached program called with inputs of structure {tree}, exported for {in_tree}")
+        # The program was exported for strongly typed inputs; a weakly typed
+        # one (e.g. an eager start state's step counter) would make jit
+        # compile a second variant beside the one the outputs feed back
+        # (measured on the CPU sweep: a second compilation per program).
+        leaves = [jax.lax.convert_element_type(x, x.dtype) if getattr(x, "weak_type", False) else x for x in leaves]
+        # Likewise uncommitted inputs (eager or host arrays) against the
+        # committed outputs of a previous call: jit(exported.call) compiles one
+        # variant per input placement (the CPU sweep compiled each program twice).
+        leaves = jax.device_put(leaves, device)
         return jax.tree.unflatten(out_tree, run(*leaves))
 
+    call.jitted = run  # for tests: one compiled variant per program
     return call
 
 

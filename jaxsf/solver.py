@@ -315,7 +315,8 @@ def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r, n_active=None):
     if cfg.kkt_solver == "fused":
         from jaxsf.riccati_kernel import riccati_solve_fused
 
-        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
+        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active,
+                                   layout=cfg.riccati_layout)
     return riccati_solve(dt, Q, q, R, r, unroll=cfg.unroll)
 
 

@@ -41,6 +41,9 @@ def add_solver_options(p) -> None:
                         "auto: fused on an NVIDIA GPU, condensed on another GPU, riccati otherwise")
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
+    p.add_argument("--riccati-layout", default=None, choices=("blocked", "dense"),
+                   help="data layout of the fused kernel (MPCConfig.riccati_layout, default blocked; speed and "
+                        "round-off only)")
     p.add_argument("--ls-batch", type=int, default=None,
                    help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
                         "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only: the same step, bit-equal on a CPU; "
@@ -81,6 +84,7 @@ def apply_solver_options(cfg, args):
     """cfg with the MPC speed settings of ``args`` (validated by MPCConfig)."""
     kw = {"kkt_solver": kkt_solver(args.kkt_solver)}
     picked = {"unroll": getattr(args, "unroll", None), "num_warps": getattr(args, "num_warps", None),
+              "riccati_layout": getattr(args, "riccati_layout", None),
               "ls_batch": ls_batch(getattr(args, "ls_batch", None))}
     kw.update({f: v for f, v in picked.items() if v is not None})
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))

@@ -308,7 +308,8 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
 
 
 def _label(mpc: Dict) -> str:
-    return f"{mpc['kkt_solver']} ls{mpc.get('ls_batch', 1)}"
+    lay = f" {mpc.get('riccati_layout', 'blocked')}" if mpc["kkt_solver"] == "fused" else ""
+    return f"{mpc['kkt_solver']}{lay} ls{mpc.get('ls_batch', 1)}"
 
 
 def loop(models, mpc: Dict, chunk: int = 25, lanes: int = 0, seeds=None):
@@ -375,6 +376,8 @@ def _parse(argv):
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
+    ap.add_argument("--riccati-layout", default="blocked", choices=("blocked", "dense"),
+                    help="data layout of the fused kernel (MPCConfig.riccati_layout)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
                          "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
@@ -389,7 +392,7 @@ def main(argv=None):
     import jaxsf  # noqa: F401  (float64)
 
     mpc = {"kkt_solver": kkt_solver(args.kkt_solver), "num_warps": args.num_warps,
-           "ls_batch": args.ls_batch}
+           "ls_batch": args.ls_batch, "riccati_layout": args.riccati_layout}
 
     print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
     for part in args.parts:

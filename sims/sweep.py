@@ -231,7 +231,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
-            "kkt_solver": cfg.mpc.kkt_solver, "ls_batch": cfg.mpc.ls_batch,
+            "kkt_solver": cfg.mpc.kkt_solver, "ls_batch": cfg.mpc.ls_batch, "riccati_layout": cfg.mpc.riccati_layout,
             "lanes": lanes, "host_max_rss_mib": max([_max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
     # With workers the programs ran in the workers: peak device memory is the

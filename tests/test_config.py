@@ -57,6 +57,7 @@ def test_defaults_equal_spec():
     (MPCConfig, dict(kkt_solver="lu"), "kkt_solver"),
     (MPCConfig, dict(num_warps=3), "num_warps"),
     (MPCConfig, dict(num_warps=2.0), "num_warps"),
+    (MPCConfig, dict(riccati_layout="sparse"), "riccati_layout"),
     (MPCConfig, dict(ls_batch=0), "ls_batch"),
     (MPCConfig, dict(max_ls=4, ls_batch=5), "ls_batch"),
     (SweepConfig, dict(horizons=(1, 0)), "horizons"),

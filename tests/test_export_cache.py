@@ -74,6 +74,18 @@ def test_cold_then_loaded_equal_jit_and_loaded_does_not_trace(tmp_path):
     assert again.hit
 
 
+def test_one_compilation_for_eager_and_fed_back_inputs(tmp_path):
+    """Weakly typed, uncommitted inputs (an eager start state) and the
+    committed, strongly typed outputs fed back run one compiled variant."""
+    p = ec.cached_program(_fn([]), _args(), "f", "static", str(tmp_path))
+    s, c = _args()
+    assert s.k.weak_type
+    out = p.call(s, c)
+    out = p.call(out[0], jnp.asarray(np.float64(1.5)))
+    p.call(out[0], c)
+    assert p.call.jitted._cache_size() == 1
+
+
 def test_key_changes_with_shapes_static_key_and_name(tmp_path):
     fn = _fn([])
     base = ec.program_key("f", "s", _args())
