@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from concurrent.futures import ThreadPoolExecutor
 import hashlib
 import json
 import os
@@ -724,16 +725,27 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             bar.update(chunk)
         bar.close()
         t_rec = time.perf_counter()
-        for g, glog in zip(groups, logs):
-            summaries = summarize_on_host(glog)
-            for i, k in enumerate(g.keys):
-                log_i = jax.tree.map(lambda a: a[i], glog)
-                rec = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp)
-                if save_traces:
-                    store.save_trace(k, log_i)
-                store.save(k, rec)
-                done[k] = rec
-                computed += 1
+
+        def write(k, rec, log_i):
+            # The trace first: a record on disk means its run is finished.
+            if log_i is not None:
+                store.save_trace(k, log_i)
+            store.save(k, rec)
+
+        # Threads: each file is written and fsync'ed on its own, which waits
+        # on the disk, not the GIL (540 files of a 270-run sweep).
+        with ThreadPoolExecutor(max_workers=8) as pool:
+            writes = []
+            for g, glog in zip(groups, logs):
+                summaries = summarize_on_host(glog)
+                for i, k in enumerate(g.keys):
+                    rec = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp)
+                    log_i = jax.tree.map(lambda a: a[i], glog) if save_traces else None
+                    writes.append(pool.submit(write, k, rec, log_i))
+                    done[k] = rec
+            for w in writes:
+                w.result()  # a failed write raises here, after the others finished
+        computed += len(writes)
         if os.path.exists(ck_path):
             os.unlink(ck_path)
         records_s = time.perf_counter() - t_rec
