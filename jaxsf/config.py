@@ -213,10 +213,12 @@ class MPCConfig:
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2
     # Data layout of the "fused" kernel (jaxsf.riccati_kernel.LAYOUTS):
+    # "dense" (16 x 16 products with A and B; measured on H100/H200) or
     # "blocked" (8 x 8 position/velocity blocks, the dynamics applied as
-    # block sums) or "dense" (16 x 16 products with A and B).  Speed and
-    # round-off only.
-    riccati_layout: str = "blocked"
+    # block sums, about a fifth of the flops per stage; checked in Pallas'
+    # interpreter and lowered to Triton IR, not yet run on a GPU, so not the
+    # default).  Speed and round-off only.
+    riccati_layout: str = "dense"
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is

@@ -177,7 +177,9 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
     None or "": plain ``jax.jit(fn)``, traced as usual (``hit`` False,
     ``path`` None), as also with several devices or processes.
     A file that cannot be read or deserialised is replaced and reported in
-    ``problem``; it never fails the call.
+    ``problem``, and a function ``jax.export`` refuses (e.g. one with
+    callbacks) runs as plain ``jax.jit(fn)`` with the reason in ``problem``:
+    neither fails the call.
     """
     problem = None
     if cache_dir and importlib.util.find_spec("flatbuffers") is None:
@@ -193,7 +195,12 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
             return Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), True, path, None)
         except Exception as exc:  # noqa: BLE001  (a stale or truncated file: export again)
             problem = f"{path}: unreadable exported program ({type(exc).__name__}: {str(exc)[:200]}); re-exported"
-    exp, in_tree, out_tree = _export(fn, args)
+    try:
+        exp, in_tree, out_tree = _export(fn, args)
+    except Exception as exc:  # noqa: BLE001  (something jax.export refuses: trace as usual, say why)
+        f = jax.jit(fn)
+        return Program(f, jax.eval_shape(f, *args), False, None,
+                       f"{name}: not exportable ({type(exc).__name__}: {str(exc)[:200]}); traced every time")
     _write(path, exp, in_tree, out_tree)
     # Run what a later process will load (no weak types), not the in-memory export.
     exp = jax.export.deserialize(exp.serialize())

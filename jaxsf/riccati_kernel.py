@@ -265,7 +265,7 @@ LAYOUTS = ("blocked", "dense")
 
 @functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret", "layout"))
 def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None,
-                        layout: str = "blocked"):
+                        layout: str = "dense"):
     """The barrier QP of :func:`jaxsf.solver.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 
@@ -279,9 +279,10 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     backward sweep then visits only the active stages (in a batch of mixed
     horizons, a program's work is its own horizon's, not the longest); the
     answer is the padded sweep's to the bit.
-    ``layout`` (static): "blocked" (:func:`_kernel_blocked`, 8 x 8 blocks
-    and the dynamics' structure) or "dense" (:func:`_kernel`, 16 x 16
-    products with A and B); the same recursion, round-off apart.
+    ``layout`` (static): "dense" (:func:`_kernel`, 16 x 16 products with A
+    and B) or "blocked" (:func:`_kernel_blocked`, 8 x 8 blocks and the
+    dynamics' structure; not yet run on a GPU); the same recursion,
+    round-off apart (MPCConfig.riccati_layout).
     Returns dU (N, 6), dX (N, 12).
     """
     if layout not in LAYOUTS:

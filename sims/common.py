@@ -42,8 +42,8 @@ def add_solver_options(p) -> None:
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
     p.add_argument("--riccati-layout", default=None, choices=("blocked", "dense"),
-                   help="data layout of the fused kernel (MPCConfig.riccati_layout, default blocked; speed and "
-                        "round-off only)")
+                   help="data layout of the fused kernel (MPCConfig.riccati_layout, default dense; blocked is "
+                        "not yet measured on a GPU; speed and round-off only)")
     p.add_argument("--ls-batch", type=int, default=None,
                    help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
                         "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only: the same step, bit-equal on a CPU; "

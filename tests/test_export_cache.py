@@ -145,3 +145,16 @@ def test_run_sweep_with_program_cache_equals_without_and_skips_tracing(tmp_path,
     assert ref.computed == cold.computed == warm.computed == 4
     assert ref.records == cold.records == warm.records
     assert not warm.problems
+
+
+def test_unexportable_function_runs_as_jit_and_says_why(tmp_path):
+    """A host callback cannot be exported: the program is plain jit, the
+    reason is in ``problem``, nothing is written."""
+    def fn(x):
+        return jax.pure_callback(lambda a: np.sin(a), jax.ShapeDtypeStruct(x.shape, x.dtype), x) + 1.0
+
+    x = jnp.linspace(0.0, 1.0, 4)
+    p = ec.cached_program(fn, (x,), "cb", "s", str(tmp_path))
+    assert p.path is None and not p.hit and "not exportable" in p.problem
+    np.testing.assert_array_equal(np.asarray(p.call(x)), np.sin(np.asarray(x)) + 1.0)
+    assert os.listdir(tmp_path) == []

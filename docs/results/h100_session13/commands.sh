@@ -1,4 +1,6 @@
-# Session 13, one device call (run from the repo root; base/ holds `git archive dca4f1b jaxsf sims`).
+# Session 13's planned device call (no machine started in session 13; run from the repo root; base/ holds
+# `git archive dca4f1b jaxsf sims`: mkdir base && git archive dca4f1b jaxsf sims | tar -x -C base).
+#   LIMIT=560 bash docs/results/h100_session13/commands.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 O=${OUT:-gpu_out}; mkdir -p $O; W=/tmp/s13; rm -rf $W; mkdir -p $W; T0=$(date +%s); LIMIT=${LIMIT:-560}
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
@@ -11,16 +13,18 @@ sw() { name=$1; dir=$2; cache=$3; shift 3; el "sweep $name XLA_FLAGS=$SWFLAGS $*
 lp() { label=$1; dir=$2; shift 2; el "loop $label XLA_FLAGS=${LPFLAGS:-$CB} $*" | tee -a $O/loop.log
   ( cd $dir && export PYTHONPATH=$PWD XLA_FLAGS=${LPFLAGS:-$CB} && timeout 80 python -m sims.profile_gpu loop --models mixed "$@" 2>&1 ) | grep -v cuda_timer | grep "loop\|rror" | tee -a $O/loop.log; }
 ms() { grep -A1 "^\[.*loop $1 " $O/loop.log | grep -o '[0-9.]* ms/step' | head -1 | cut -d' ' -f1; }
-# Order: what the goal needs first (the blocked kernel must compile; the sweeps), then comparisons.
-LAY=blocked
-lp new . --ls-batch 4 --riccati-layout blocked
-[ -z "$(ms new)" ] && LAY=dense && el "blocked layout failed: sweeps with dense" | tee -a $O/loop.log
+# Order: the layouts' loop probes (the faster, if it ran, for the sweeps), the sweeps, then comparisons.
 SWFLAGS=$CB
+lp dense . --ls-batch 4 --riccati-layout dense
+lp blocked . --ls-batch 4 --riccati-layout blocked
+d=$(ms dense); b=$(ms blocked); LAY=dense
+[ -n "$b" ] && awk -v b=$b -v d=${d:-1e9} 'BEGIN{exit !(b < d)}' && LAY=blocked
+el "sweep layout: $LAY (ms/step dense $d, blocked $b)" | tee -a $O/loop.log
 sw cold . c_new --riccati-layout $LAY
 cp $W/s_cold/results.json $O/results.json 2>/dev/null
 sw warm . c_new --riccati-layout $LAY
-[ "$(left)" -gt 200 ] && sw warm2 . c_new --riccati-layout $LAY
 [ "$(left)" -gt 70 ] && lp base base --ls-batch 4
+[ "$(left)" -gt 60 ] && sw warm2 . c_new --riccati-layout $LAY
 [ "$(left)" -gt 70 ] && LPFLAGS="$CB --xla_gpu_gemm_rewrite_size_threshold=2000" lp thr2000 . --ls-batch 4 --riccati-layout $LAY
 if [ "$(left)" -gt 60 ]; then el "fused micro" | tee -a $O/loop.log
   timeout $(( $(left) - 3 )) python -m sims.profile_gpu fused 2>&1 | grep -v cuda_timer | grep "micro\|rror" | tee -a $O/loop.log; fi
