@@ -178,6 +178,7 @@ class TaskConfig:
 
 
 KKT_SOLVERS = ("riccati", "condensed", "fused")
+RICCATI_LAYOUTS = ("dense", "blocked")  # jaxsf.riccati_kernel
 
 
 @dataclass(frozen=True)
@@ -237,8 +238,8 @@ class MPCConfig:
         _int_in("num_warps", self.num_warps, 1, 8)
         if self.num_warps not in (1, 2, 4, 8):  # an int by now: Triton takes powers of two
             raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
-        if not isinstance(self.riccati_layout, str) or self.riccati_layout not in ("blocked", "dense"):
-            raise ValueError(f"riccati_layout must be 'blocked' or 'dense', got {self.riccati_layout!r}")
+        if not isinstance(self.riccati_layout, str) or self.riccati_layout not in RICCATI_LAYOUTS:
+            raise ValueError(f"riccati_layout must be one of {RICCATI_LAYOUTS}, got {self.riccati_layout!r}")
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
         _positive("obj_scale", self.obj_scale, upper=1e12)

@@ -27,7 +27,8 @@ re-exports).  Anything else a traced function closes over must be in
 ``static_key``.
 
 Limits: one device, one process (with several the program is sharded and is
-traced as usual); effects (callbacks) are not exportable and raise.  The
+traced as usual); a function ``jax.export`` refuses (e.g. with callbacks)
+is traced as usual, with the reason reported.  The
 fused Riccati kernel is a Triton custom call, which ``jax.export`` refuses
 by default because Triton IR is not stable across versions; here the key
 holds the exact versions, so the check is disabled for it.
@@ -100,8 +101,8 @@ class Program(NamedTuple):
     call: ``call(*args) -> out`` with the pytree structures of the traced
     function; out_shapes: the output pytree of ShapeDtypeStructs (no trace
     needed); hit: whether it was loaded from disk; path: its file (None when
-    not cached); problem: why a file on disk was not used (None if it was,
-    or there was none).
+    not cached); problem: None, or why the disk cache was not used as is (an
+    unreadable file replaced, an unexportable function, no flatbuffers).
     """
 
     call: Callable
@@ -185,8 +186,7 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
     if cache_dir and importlib.util.find_spec("flatbuffers") is None:
         problem, cache_dir = "flatbuffers is not installed (jax.export needs it): programs are traced every time", None
     if not cache_dir or len(jax.devices()) > 1 or jax.process_count() > 1:
-        f = jax.jit(fn)
-        return Program(f, jax.eval_shape(f, *args), False, None, problem)
+        return _plain(fn, args, problem)
     os.makedirs(cache_dir, exist_ok=True)
     path = os.path.join(cache_dir, f"{name}-{program_key(name, static_key, args)[:40]}.jaxexport")
     if os.path.exists(path):
@@ -198,13 +198,18 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
     try:
         exp, in_tree, out_tree = _export(fn, args)
     except Exception as exc:  # noqa: BLE001  (something jax.export refuses: trace as usual, say why)
-        f = jax.jit(fn)
-        return Program(f, jax.eval_shape(f, *args), False, None,
-                       f"{name}: not exportable ({type(exc).__name__}: {str(exc)[:200]}); traced every time")
+        return _plain(fn, args, f"{name}: not exportable ({type(exc).__name__}: {str(exc)[:200]}); traced every time")
     _write(path, exp, in_tree, out_tree)
     # Run what a later process will load (no weak types), not the in-memory export.
     exp = jax.export.deserialize(exp.serialize())
     return Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), False, path, problem)
+
+
+def _plain(fn, args, problem) -> Program:
+    # An already jitted fn is used as it is: a new jit around it would not
+    # share its trace cache (e.g. make_advance's lru-cached programs).
+    f = fn if hasattr(fn, "lower") else jax.jit(fn)
+    return Program(f, jax.eval_shape(f, *args), False, None, problem)
 
 
 def _out_shapes(exported, out_tree):

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from jaxsf import ocp
+from jaxsf.config import RICCATI_LAYOUTS
 
 NU, NX = ocp.NU, ocp.NX
 NUP, NXP = 8, 16  # padded sizes (powers of two)
@@ -260,7 +261,7 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-LAYOUTS = ("blocked", "dense")
+LAYOUTS = RICCATI_LAYOUTS
 
 
 @functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret", "layout"))

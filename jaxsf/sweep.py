@@ -49,12 +49,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from concurrent.futures import ThreadPoolExecutor
 import hashlib
 import json
 import os
 import re
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from typing import Dict, List, NamedTuple, Sequence, Tuple
 
 import jax
@@ -787,23 +787,20 @@ def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int, program_c
     from jaxsf.export_cache import cached_program
 
     problems = []
-    inits, advs = [], []
-    for g, r in zip(groups, runs):
-        sk = repr((g.static, chunk, lanes))
-        f_init = make_init((g,), lanes)
-        if not lanes:
-            p = cached_program(f_init, ((r,),), "init", sk, program_cache)
-            problems += [p.problem] if p.problem else []
-            f_init = p.call
-        inits.append(f_init)
+
+    def program(fn, args, name, g):
+        p = cached_program(fn, args, name, repr((g.static, chunk, lanes)), program_cache)
+        problems.extend([p.problem] if p.problem else [])
+        return p
+
+    # lanes >= 1 starts run by run (not one program): nothing to export.
+    inits = [program(make_init((g,), lanes), ((r,),), "init", g).call if not lanes else make_init((g,), lanes)
+             for g, r in zip(groups, runs)]
     states = tuple(f((r,))[0] for f, r in zip(inits, runs))
-    logs_shape = []
-    for g, r, s in zip(groups, runs, states):
-        p = cached_program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", repr((g.static, chunk, lanes)),
-                           program_cache)
-        problems += [p.problem] if p.problem else []
-        advs.append(p.call)
-        logs_shape.append(p.out_shapes[1][0])
+    advs = [program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", g)
+            for g, r, s in zip(groups, runs, states)]
+    logs_shape = [p.out_shapes[1][0] for p in advs]
+    advs = [p.call for p in advs]
 
     def advance(runs, states):
         out = [f((r,), (s,)) for f, r, s in zip(advs, runs, states)]

@@ -33,6 +33,7 @@ def gpu_command_buffers() -> None:
 
 def add_solver_options(p) -> None:
     """--unroll and --kkt-solver (MPCConfig speed settings; results agree to round-off)."""
+    from jaxsf.config import RICCATI_LAYOUTS  # here, not at import: callers set XLA_FLAGS before jax starts
     p.add_argument("--unroll", type=int, default=None,
                    help="Riccati stages per scan iteration (MPCConfig.unroll, default 1; speed only)")
     p.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
@@ -41,7 +42,7 @@ def add_solver_options(p) -> None:
                         "auto: fused on an NVIDIA GPU, condensed on another GPU, riccati otherwise")
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
-    p.add_argument("--riccati-layout", default=None, choices=("blocked", "dense"),
+    p.add_argument("--riccati-layout", default=None, choices=RICCATI_LAYOUTS,
                    help="data layout of the fused kernel (MPCConfig.riccati_layout, default dense; blocked is "
                         "not yet measured on a GPU; speed and round-off only)")
     p.add_argument("--ls-batch", type=int, default=None,

@@ -367,6 +367,8 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes:
 
 
 def _parse(argv):
+    from jaxsf.config import RICCATI_LAYOUTS
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
     ap.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
@@ -376,7 +378,7 @@ def _parse(argv):
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
-    ap.add_argument("--riccati-layout", default="dense", choices=("blocked", "dense"),
+    ap.add_argument("--riccati-layout", default="dense", choices=RICCATI_LAYOUTS,
                     help="data layout of the fused kernel (MPCConfig.riccati_layout)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
