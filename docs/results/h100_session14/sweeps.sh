@@ -12,6 +12,7 @@ sw() { name=$1; cache=$2; shift 2; el "sweep $name XLA_FLAGS=$XLA_FLAGS $*" | te
   grep -v cuda_timer $W/$name.log | grep "computed\|total\|real\|rror\|post-processing\|note" | tee -a $O/sweeps.log; }
 for L in ${LAYS:-dense}; do
   [ "$(left)" -gt 90 ] && sw cold_$L c_$L --riccati-layout $L
+  [ -f $W/s_cold_$L/results.json ] || continue  # failed or not run: the next layout gets the time
   [ "$(left)" -gt 50 ] && sw warm_$L c_$L --riccati-layout $L
 done
 for L in ${LAYS:-dense}; do [ "$(left)" -gt 50 ] && sw warm2_$L c_$L --riccati-layout $L; done
