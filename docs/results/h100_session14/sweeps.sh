@@ -15,7 +15,7 @@ for L in ${LAYS:-dense}; do
   [ -f $W/s_cold_$L/results.json ] || continue  # failed or not run: the next layout gets the time
   [ "$(left)" -gt 50 ] && sw warm_$L c_$L --riccati-layout $L
 done
-for L in ${LAYS:-dense}; do [ "$(left)" -gt 50 ] && sw warm2_$L c_$L --riccati-layout $L; done
+for L in ${LAYS:-dense}; do [ -f $W/s_cold_$L/results.json ] && [ "$(left)" -gt 50 ] && sw warm2_$L c_$L --riccati-layout $L; done
 # The baseline tree base/ (git archive dca4f1b jaxsf sims), if there and time is left.
 [ -d base ] && [ "$(left)" -gt 150 ] && ( cd base && sw cold_base c_base && sw warm_base c_base )
 for L in ${LAYS:-dense}; do cp $W/s_cold_$L/results.json $O/results_$L.json 2>/dev/null; done
