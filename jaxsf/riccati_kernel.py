@@ -77,6 +77,32 @@ def _tmv(a, v):
     return jnp.sum(a * v[:, None], axis=0)
 
 
+def _gauss_jordan(H, Gs, g):
+    """Pivot-free Gauss-Jordan elimination of [H | Gs... | g] over the 6 real
+    pivots (the padding block of H is the identity with zero coupling, so it
+    is already reduced): returns (H^-1 G for G in Gs, H^-1 g).  H (8, 8);
+    each G (8, m); g (8,).  A non-positive pivot gives NaN (H not positive
+    definite).  Rows and columns are picked with iota masks and sums, as
+    Triton blocks have no dynamic indexing.  Both layouts' kernels use it."""
+    ru = jax.lax.broadcasted_iota(jnp.int32, H.shape, 0)
+    cu = jax.lax.broadcasted_iota(jnp.int32, H.shape, 1)
+    iu = jax.lax.broadcasted_iota(jnp.int32, g.shape, 0)
+    rg = [jax.lax.broadcasted_iota(jnp.int32, G.shape, 0) for G in Gs]
+    Gs = list(Gs)
+    for j in range(NU):
+        hrow = jnp.sum(jnp.where(ru == j, H, 0.0), axis=0)
+        piv = jnp.sum(jnp.where(iu == j, hrow, 0.0))
+        inv = jnp.where(piv > 0.0, 1.0 / piv, jnp.nan)
+        hrow = hrow * inv
+        rows = [jnp.sum(jnp.where(r == j, G, 0.0), axis=0) * inv for r, G in zip(rg, Gs)]
+        gj = jnp.sum(jnp.where(iu == j, g, 0.0)) * inv
+        hcol = jnp.sum(jnp.where(cu == j, H, 0.0), axis=1)
+        H = jnp.where(ru == j, hrow[None, :], H - hcol[:, None] * hrow[None, :])
+        Gs = [jnp.where(r == j, row[None, :], G - hcol[:, None] * row[None, :]) for r, G, row in zip(rg, Gs, rows)]
+        g = jnp.where(iu == j, gj, g - hcol * gj)
+    return Gs, g
+
+
 def _kernel(*refs, n: int, barrier, ragged: bool):
     # Inputs A, A^T, B, B^T, Q, q, R, r (and n_active when ragged); outputs dU, dX, K, kff.
     A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref = refs[:8]
@@ -84,8 +110,6 @@ def _kernel(*refs, n: int, barrier, ragged: bool):
     A, At, B, Bt = A_ref[...], At_ref[...], B_ref[...], Bt_ref[...]
     ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
     cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
-    ru16 = jax.lax.broadcasted_iota(jnp.int32, (NUP, NXP), 0)
-    iu = jax.lax.broadcasted_iota(jnp.int32, (NUP,), 0)
     eye_x = (jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 0)
              == jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 1)).astype(A.dtype)
 
@@ -104,20 +128,8 @@ def _kernel(*refs, n: int, barrier, ragged: bool):
         H = _mm(BtP, B) + jnp.where(ru == cu, Rk[None, :], 0.0)  # B^T P B + diag(R)
         G = _mm(BtP, A)  # B^T P A
         g = rk + _mv(Bt, p)  # r + B^T p
-        # Gauss-Jordan on [H | G g] over the 6 real pivots (the padding block
-        # of H is the identity with zero coupling, so it is already reduced).
         G0 = G
-        for j in range(NU):
-            hrow = jnp.sum(jnp.where(ru == j, H, 0.0), axis=0)
-            piv = jnp.sum(jnp.where(iu == j, hrow, 0.0))
-            inv = jnp.where(piv > 0.0, 1.0 / piv, jnp.nan)
-            hrow = hrow * inv
-            grow = jnp.sum(jnp.where(ru16 == j, G, 0.0), axis=0) * inv
-            gj = jnp.sum(jnp.where(iu == j, g, 0.0)) * inv
-            hcol = jnp.sum(jnp.where(cu == j, H, 0.0), axis=1)
-            H = jnp.where(ru == j, hrow[None, :], H - hcol[:, None] * hrow[None, :])
-            G = jnp.where(ru16 == j, grow[None, :], G - hcol[:, None] * grow[None, :])
-            g = jnp.where(iu == j, gj, g - hcol * gj)
+        (G,), g = _gauss_jordan(H, (G,), g)  # H^-1 [B^T P A | r + B^T p]
         K, kff = -G, -g
         K_ref[k] = K
         kff_ref[k] = kff
@@ -171,7 +183,6 @@ def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
     h = 0.5 * dt * dt
     ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
     cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
-    iu = jax.lax.broadcasted_iota(jnp.int32, (NUP,), 0)
     eye = (ru == cu).astype(Q_ref.dtype)
 
     def sym(Pqq, Pqv, Pvq, Pvv):  # 0.5 (P + P^T) blockwise; the vq block is exactly the qv block's transpose
@@ -193,21 +204,7 @@ def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
         Gq, Gv = Bq, dt * Bq + Bv  # B^T P A
         g = rk + h * pq + dt * pv  # r + B^T p
         Gq0, Gv0 = Gq, Gv
-        # Gauss-Jordan on [H | Gq Gv g] over the 6 real pivots (the padding
-        # block of H is the identity with zero coupling: already reduced).
-        for j in range(NU):
-            hrow = jnp.sum(jnp.where(ru == j, H, 0.0), axis=0)
-            piv = jnp.sum(jnp.where(iu == j, hrow, 0.0))
-            inv = jnp.where(piv > 0.0, 1.0 / piv, jnp.nan)
-            hrow = hrow * inv
-            gq_row = jnp.sum(jnp.where(ru == j, Gq, 0.0), axis=0) * inv
-            gv_row = jnp.sum(jnp.where(ru == j, Gv, 0.0), axis=0) * inv
-            gj = jnp.sum(jnp.where(iu == j, g, 0.0)) * inv
-            hcol = jnp.sum(jnp.where(cu == j, H, 0.0), axis=1)
-            H = jnp.where(ru == j, hrow[None, :], H - hcol[:, None] * hrow[None, :])
-            Gq = jnp.where(ru == j, gq_row[None, :], Gq - hcol[:, None] * gq_row[None, :])
-            Gv = jnp.where(ru == j, gv_row[None, :], Gv - hcol[:, None] * gv_row[None, :])
-            g = jnp.where(iu == j, gj, g - hcol * gj)
+        (Gq, Gv), g = _gauss_jordan(H, (Gq, Gv), g)  # H^-1 [B^T P A (both column blocks) | r + B^T p]
         Kq, Kv, kff = -Gq, -Gv, -g
         K_ref[k, 0] = Kq
         K_ref[k, 1] = Kv
