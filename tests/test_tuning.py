@@ -42,7 +42,15 @@ def _unrolled_newton(st, data, sol, iters):
     dense exact Hessian by autodiff, `iters` unrolled Newton steps from the
     solver's solution (its value held constant) and differentiated through.
     Each bound keeps the complementarity product z s of the solution as its
-    barrier weight, the system the implicit derivative linearises."""
+    barrier weight, the system the implicit derivative linearises.
+
+    At the solver's solution the barrier gradient g is ~0, so the derivative
+    of one step, d/dp [u - H^-1 g] = -H^-1 dg/dp - (dH^-1/dp) g, is the
+    implicit-function derivative of this condensed problem up to O(|g|), and
+    later steps add only O(|g|) more: measured on the "rest" case, 3 steps
+    against 1 differ by 7.1e-10 absolute (1.3e-11 of the largest entry, 54.6),
+    far inside the test's 1e-6, while each step is a third-order AD trace
+    (1 step: 52 s to compile on the 2-core CPU, 3 steps: 105 s)."""
     c = CFG.mpc.obj_scale * st.dt
     bnds = ocp.bounds(st.robot)
     sl = solver._slacks(sol.U, sol.X, bnds, data.mask)
@@ -80,7 +88,7 @@ def test_implicit_matches_unrolled_newton(case):
         return jnp.sum(rU * s.U) + jnp.sum(rX * s.X)
 
     def f_ref(d):
-        U, X = _unrolled_newton(st, d, sol, 3)
+        U, X = _unrolled_newton(st, d, sol, 1)
         return jnp.sum(rU * U) + jnp.sum(rX * X)
 
     g_imp, g_ref = jax.jit(jax.grad(f_imp))(data), jax.jit(jax.grad(f_ref))(data)
