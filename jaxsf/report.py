@@ -138,7 +138,7 @@ def claims(records: Sequence[Dict], timing: Optional[Dict] = None, limits=(1.0, 
                      "holds": bool(worst < 10.0 and (not est or worst_e < 5.0))})
     else:
         rows.append({"claim": "5. MPC time < 10 ms per step; estimator < 5 ms",
-                     "measured": "no single-instance timing given", "holds": None})
+                     "measured": f"no single-instance timing given ({BENCH_HINT})", "holds": None})
     return rows
 
 
@@ -177,10 +177,24 @@ def fig5(records: Sequence[Dict], path: str) -> None:
     plt.close(fig)
 
 
+# How to get the single-instance timing that Fig. 6 and claim 5 need: the
+# sweep's batched programs cannot time one solve.
+BENCH_HINT = "python -m sims.bench_mpc --out DIR, then the sweep again: finished runs are loaded"
+
+
 def fig6(timing: Optional[Dict], path: str) -> None:
-    """Fig. 6: single-instance MPC compute time per step against horizon."""
+    """Fig. 6: single-instance MPC compute time per step against horizon.
+
+    ``timing`` as :func:`claims` takes it (``sims.sweep.load_timing``); None
+    or without an "mpc" table: the axes say how to measure it instead."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    if not (timing and timing.get("mpc")):
+        ax.text(0.5, 0.3, "no single-instance timing given:\n" + BENCH_HINT.replace(", then", ",\nthen"),
+                transform=ax.transAxes, ha="center", va="center", fontsize=8,
+                bbox=dict(facecolor="white", edgecolor="0.6"))
+        ax.set_xlim(0, 55)
+        ax.set_ylim(0.1, 1000)
     if timing and timing.get("mpc"):
         for m, per in timing["mpc"].items():
             ns = sorted(int(n) for n in per)

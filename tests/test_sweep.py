@@ -392,6 +392,9 @@ def test_sweep_reads_the_timing_json_bench_mpc_writes(tmp_path):
     assert "estimator not timed" in c5["measured"] and "nan" not in c5["measured"]
     t["estimator"] = {"rbfn": {"median_ms": 1.0, "p95_ms": 2.5}}
     assert "worst p95 estimator 2.5 ms" in report.claims([rec], t)[-1]["measured"]
+    for none in (None, {}, {"mpc": {}}):  # no timing: not judged, and says how to measure it
+        c5 = report.claims([rec], none)[-1]
+        assert c5["holds"] is None and "sims.bench_mpc --out" in c5["measured"]
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"latency": "x"}))
     with pytest.raises(ValueError, match="latency"):
