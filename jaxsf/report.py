@@ -195,7 +195,7 @@ def fig6(timing: Optional[Dict], path: str) -> None:
                 bbox=dict(facecolor="white", edgecolor="0.6"))
         ax.set_xlim(0, 55)
         ax.set_ylim(0.1, 1000)
-    if timing and timing.get("mpc"):
+    else:
         for m, per in timing["mpc"].items():
             ns = sorted(int(n) for n in per)
             med = [per[str(n) if str(n) in per else n]["median_ms"] for n in ns]

@@ -72,7 +72,8 @@ def _unrolled_newton(st, data, sol, iters):
 @pytest.mark.parametrize("case", ["rest", "fast"])
 def test_implicit_matches_unrolled_newton(case):
     """dU/d(x0, weights, lambda, refs, surface) of the implicit VJP equals that
-    of a converged unrolled Newton solve, with active input ("rest": the
+    of an unrolled Newton step from the converged solution (see
+    _unrolled_newton), with active input ("rest": the
     start accelerates at |u| = u_max) and state ("fast": |qd| near qd_max)
     bounds.  Needs the true Hessian: the convexified or Gauss-Newton one
     would not match."""
