@@ -1,6 +1,15 @@
-import numpy as np, glob
-fs = sorted(glob.glob('/tmp/fresh15/results/runs/*.npz'))
-I = np.array([np.load(f)['mpc_iterations'] for f in fs])  # (270, 600)
+"""Lock-step against "persistent lanes" on a sweep's iteration traces: python sched.py SWEEP_DIR.
+
+Costs in interior-point iterations: a tick is one batched iteration; the
+per-step work (scan, estimator, plant) costs A ticks and runs for every lane
+whenever any lane is released (waiting share >= f, or none active)."""
+import sys
+
+import numpy as np
+
+from iters import load
+
+I = load(sys.argv[1])  # (270, 600)
 L, T = I.shape
 def baseline(A, chunk=50):
     return I.max(0).sum() + A * T

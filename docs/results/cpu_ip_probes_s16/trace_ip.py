@@ -1,7 +1,6 @@
 """Per-iteration trace of one MPC solve of a closed loop (eager, Python while loops)."""
 import sys, dataclasses
-import numpy as np
-import jax, jax.numpy as jnp
+import jax
 jax.config.update("jax_enable_x64", True)
 from jaxsf.config import default_config, SweepConfig
 from jaxsf import simulation as sim, solver, estimation, sweep as sw
@@ -16,7 +15,7 @@ s = jax.jit(lambda r: sim.loop_init(static, r))(run)
 if k:
     s, _ = jax.jit(lambda r, s: sim.loop_advance(static, r, s, k))(run, s)
 st = static.ocp
-sc, fault = sim._faulty_scan(static, run, s.x, jax.random.split(s.key)[1], s.k)
+sc, _ = sim._faulty_scan(static, run, s.x, jax.random.split(s.key)[1], s.k)
 est = estimation.estimator_step(static.kind, s.est, sc, cfg.estimator)
 if k == 0: est = s.est
 data = sim.make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
@@ -48,6 +47,6 @@ jax.lax.while_loop = orig
 print(f"{model} N{N} s{seed} step {k} mu_init {mu_init}: status {int(status)} it {int(stats.iterations)}")
 prevb = 0
 for j, ((it, mu, kkt, comp, stat, bt, gn), (ap, al)) in enumerate(zip(rec, ab)):
-    ad = min(fr[8*j+4:8*j+8])
+    ad = min(fr[8*j+4:8*j+8])  # solve calls _ftb 8 times per iteration: 4 primal, then 4 dual
     print(f"  it {it:2d} mu_next {mu:.1e} kkt {kkt:.2e} stat {stat:.2e} comp {comp:.2e} backtracks {bt-prevb} gn {gn} a_p {ap:.3f} alpha {al:.3f} a_d {ad:.3f}")
     prevb = bt

@@ -1,11 +1,13 @@
-"""Compile and run one CPU sweep program (mixed, lanes 1) for a horizon bucket: 50 steps of 4 runs."""
-import os, sys, time
+"""Compile and run one CPU sweep program (mixed, lanes 1) for a horizon bucket, 50 steps of its 6 runs,
+with MPCConfig.unroll from $UNROLL: UNROLL=5 python unroll_probe.py 50."""
+import dataclasses, os, sys, time
 import jax, numpy as np
 import jaxsf
 from jaxsf import sweep as sw
 horizons = tuple(int(h) for h in sys.argv[1].split(","))
-import dataclasses
-cfg = jaxsf.default_config(); U = int(os.environ.get('UNROLL', '1')); cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, unroll=U))
+U = int(os.environ.get('UNROLL', '1'))
+cfg = jaxsf.default_config()
+cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, unroll=U))
 sweep = jaxsf.SweepConfig(seeds=(0, 1), models=("quadratic", "rbfn", "ground_truth"), horizons=horizons)
 (group,) = sw.plan(sweep, cfg, "pad", mixed=True)
 runs = sw.build_runs(group, cfg, n_pad_to=1)
