@@ -214,12 +214,14 @@ class MPCConfig:
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2
     # Data layout of the "fused" kernel (jaxsf.riccati_kernel.LAYOUTS):
-    # "dense" (16 x 16 products with A and B; measured on H100/H200) or
     # "blocked" (8 x 8 position/velocity blocks, the dynamics applied as
-    # block sums, about a fifth of the flops per stage; checked in Pallas'
-    # interpreter and lowered to Triton IR, not yet run on a GPU, so not the
-    # default).  Speed and round-off only.
-    riccati_layout: str = "dense"
+    # block sums, about a fifth of the flops per stage) or "dense" (16 x 16
+    # products with A and B).  One H100, session 18, the sweep's program
+    # (sims.profile_gpu loop --models mixed --ls-batch 4): 36.42 against
+    # 41.22 ms per control step, hence the default; the warm 270-run sweep
+    # 26.5-26.8 against 30.5 s computed (docs/results/h100_session18).
+    # Speed and round-off only.
+    riccati_layout: str = "blocked"
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is

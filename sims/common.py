@@ -31,6 +31,17 @@ def gpu_command_buffers() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL".strip()
 
 
+def gpu_memory_on_demand() -> None:
+    """Let XLA:GPU allocate device memory as needed instead of reserving 75 %
+    of the card when the backend starts: the sweep peaks at about 0.2 GiB, and
+    the reservation costs start-up time.  One H100, session 18, the warm
+    270-run sweep: total 28.6-28.7 s with it off against 30.0-30.2 s with it
+    on (docs/results/h100_session18).  Must run before jax starts its backend;
+    kept out if XLA_PYTHON_CLIENT_PREALLOCATE is already set; XLA:CPU ignores
+    it."""
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
 def add_solver_options(p) -> None:
     """--unroll and --kkt-solver (MPCConfig speed settings; results agree to round-off)."""
     from jaxsf.config import RICCATI_LAYOUTS  # here, not at import: callers set XLA_FLAGS before jax starts
@@ -43,8 +54,8 @@ def add_solver_options(p) -> None:
     p.add_argument("--num-warps", type=int, default=None,
                    help="Triton warps per problem of the fused kernel (MPCConfig.num_warps, default 2; speed only)")
     p.add_argument("--riccati-layout", default=None, choices=RICCATI_LAYOUTS,
-                   help="data layout of the fused kernel (MPCConfig.riccati_layout, default dense; blocked is "
-                        "not yet measured on a GPU; speed and round-off only)")
+                   help="data layout of the fused kernel (MPCConfig.riccati_layout, default blocked, 12 %% "
+                        "faster per step than dense on one H100; speed and round-off only)")
     p.add_argument("--ls-batch", type=int, default=None,
                    help="Armijo trials evaluated side by side per line-search iteration (MPCConfig.ls_batch, "
                         "1..max_ls; default: 4 on a GPU, 1 otherwise; speed only: the same step, bit-equal on a CPU; "

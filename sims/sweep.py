@@ -48,10 +48,11 @@ if os.environ.get("JAXSF_WORKER_CPUS") and hasattr(os, "sched_setaffinity"):
 
 import numpy as np  # noqa: E402
 
-from sims.common import add_solver_options, apply_solver_options, gpu_command_buffers, use_all_cpu_cores  # noqa: E402
+from sims.common import add_solver_options, apply_solver_options, gpu_command_buffers, gpu_memory_on_demand, use_all_cpu_cores  # noqa: E402
 
 use_all_cpu_cores()  # before jax is imported
 gpu_command_buffers()
+gpu_memory_on_demand()
 
 
 def _parse(argv):
