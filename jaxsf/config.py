@@ -218,8 +218,9 @@ class MPCConfig:
     # block sums, about a fifth of the flops per stage) or "dense" (16 x 16
     # products with A and B).  One H100, session 18, the sweep's program
     # (sims.profile_gpu loop --models mixed --ls-batch 4): 36.42 against
-    # 41.22 ms per control step, hence the default; the warm 270-run sweep
-    # 26.5-26.8 against 30.5 s computed (docs/results/h100_session18).
+    # 41.22 ms per control step, hence the default; the warm 270-run sweep,
+    # both with XLA's device-memory preallocation: 27.3 / 27.7 against
+    # 30.5 s computed (docs/results/h100_session18/call4, call5).
     # Speed and round-off only.
     riccati_layout: str = "blocked"
     # Armijo trials evaluated side by side per line-search loop iteration
