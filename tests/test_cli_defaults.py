@@ -63,3 +63,33 @@ def test_gpu_command_buffers_flag(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=")
     gpu_command_buffers()
     assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer="
+
+
+def test_gpu_memory_on_demand(monkeypatch):
+    """The sweep CLI turns XLA's device-memory preallocation off unless the
+    user set XLA_PYTHON_CLIENT_PREALLOCATE, whose value it then keeps."""
+    import os
+
+    from sims.common import gpu_memory_on_demand
+
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    gpu_memory_on_demand()
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "true")
+    gpu_memory_on_demand()
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
+
+
+def test_riccati_layout_default():
+    """The fused kernel's default layout is the one measured faster on an
+    H100 (docs/results/h100_session18/call4/loop.log), in the config and in
+    the kernel's own signature, so the two cannot drift apart."""
+    import inspect
+
+    from jaxsf.config import MPCConfig
+    from jaxsf.riccati_kernel import riccati_solve_fused
+
+    sig = inspect.signature(riccati_solve_fused.__wrapped__ if hasattr(riccati_solve_fused, "__wrapped__")
+                            else riccati_solve_fused)
+    assert MPCConfig().riccati_layout == "blocked"
+    assert sig.parameters["layout"].default == MPCConfig().riccati_layout
