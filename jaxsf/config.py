@@ -179,6 +179,7 @@ class TaskConfig:
 
 KKT_SOLVERS = ("riccati", "condensed", "fused")
 RICCATI_LAYOUTS = ("dense", "blocked")  # jaxsf.riccati_kernel
+DEFAULT_RICCATI_LAYOUT = "blocked"  # MPCConfig.riccati_layout (why: see there); the kernel and CLIs use it too
 
 
 @dataclass(frozen=True)
@@ -222,7 +223,7 @@ class MPCConfig:
     # both with XLA's device-memory preallocation: 27.3 / 27.7 against
     # 30.5 s computed (docs/results/h100_session18/call4, call5).
     # Speed and round-off only.
-    riccati_layout: str = "blocked"
+    riccati_layout: str = DEFAULT_RICCATI_LAYOUT
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is

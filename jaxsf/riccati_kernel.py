@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from jaxsf import ocp
-from jaxsf.config import RICCATI_LAYOUTS
+from jaxsf.config import DEFAULT_RICCATI_LAYOUT, RICCATI_LAYOUTS
 
 NU, NX = ocp.NU, ocp.NX
 NUP, NXP = 8, 16  # padded sizes (powers of two)
@@ -263,7 +263,7 @@ LAYOUTS = RICCATI_LAYOUTS
 
 @functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret", "layout"))
 def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None,
-                        layout: str = "blocked"):
+                        layout: str = DEFAULT_RICCATI_LAYOUT):
     """The barrier QP of :func:`jaxsf.solver.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 

@@ -34,9 +34,9 @@ def gpu_command_buffers() -> None:
 def gpu_memory_on_demand() -> None:
     """Let XLA:GPU allocate device memory as needed instead of reserving 75 %
     of the card when the backend starts: the sweep peaks at about 0.2 GiB, and
-    the reservation costs start-up time.  One H100, session 18, the warm
-    270-run sweep: total 28.6-28.7 s with it off against 30.0-30.2 s with it
-    on (docs/results/h100_session18).  Must run before jax starts its backend;
+    the reservation costs start-up time.  One H100, session 18, the same code
+    and warm cache: the 270-run sweep computed in 26.5-26.8 s with it off
+    against 27.5-27.9 s with it on (docs/results/h100_session18/call6).  Must run before jax starts its backend;
     kept out if XLA_PYTHON_CLIENT_PREALLOCATE is already set; XLA:CPU ignores
     it."""
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")

@@ -308,7 +308,9 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
 
 
 def _label(mpc: Dict) -> str:
-    lay = f" {mpc.get('riccati_layout', 'blocked')}" if mpc["kkt_solver"] == "fused" else ""
+    from jaxsf.config import DEFAULT_RICCATI_LAYOUT
+
+    lay = f" {mpc.get('riccati_layout', DEFAULT_RICCATI_LAYOUT)}" if mpc["kkt_solver"] == "fused" else ""
     return f"{mpc['kkt_solver']}{lay} ls{mpc.get('ls_batch', 1)}"
 
 
@@ -367,7 +369,7 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes:
 
 
 def _parse(argv):
-    from jaxsf.config import RICCATI_LAYOUTS
+    from jaxsf.config import DEFAULT_RICCATI_LAYOUT, RICCATI_LAYOUTS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
@@ -378,7 +380,7 @@ def _parse(argv):
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
-    ap.add_argument("--riccati-layout", default="blocked", choices=RICCATI_LAYOUTS,
+    ap.add_argument("--riccati-layout", default=DEFAULT_RICCATI_LAYOUT, choices=RICCATI_LAYOUTS,
                     help="data layout of the fused kernel (MPCConfig.riccati_layout)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "

@@ -79,17 +79,3 @@ def test_gpu_memory_on_demand(monkeypatch):
     gpu_memory_on_demand()
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
 
-
-def test_riccati_layout_default():
-    """The fused kernel's default layout is the one measured faster on an
-    H100 (docs/results/h100_session18/call4/loop.log), in the config and in
-    the kernel's own signature, so the two cannot drift apart."""
-    import inspect
-
-    from jaxsf.config import MPCConfig
-    from jaxsf.riccati_kernel import riccati_solve_fused
-
-    sig = inspect.signature(riccati_solve_fused.__wrapped__ if hasattr(riccati_solve_fused, "__wrapped__")
-                            else riccati_solve_fused)
-    assert MPCConfig().riccati_layout == "blocked"
-    assert sig.parameters["layout"].default == MPCConfig().riccati_layout
