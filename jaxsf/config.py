@@ -312,6 +312,9 @@ class SimConfig:
     duration: float = 6.0  # s
     dt: float = 0.01  # s
     start_xy: Tuple[float, ...] = (0.7, -0.75)  # m, surface frame
+    # J_follow sums the stage costs of the steps with t_k >= follow_start [s]:
+    # the following once the start from rest (e_5 = -v_ref at t = 0) is over.
+    follow_start: float = 2.0
 
     def __post_init__(self):
         _positive("duration", self.duration, upper=3600.0)
@@ -320,10 +323,18 @@ class SimConfig:
         n = self.duration / self.dt
         if not math.isfinite(n) or abs(n - round(n)) > 1e-6 or round(n) < 1:
             raise ValueError(f"duration must be a positive multiple of dt={self.dt}, got {self.duration}")
+        _finite("follow_start", self.follow_start)
+        if not 0.0 <= self.follow_start < self.duration:
+            raise ValueError(f"follow_start must be in [0, duration={self.duration}) s, got {self.follow_start}")
 
     @property
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
+
+    @property
+    def follow_step(self) -> int:
+        """First step k of J_follow: the smallest k with k dt >= follow_start."""
+        return int(math.ceil(self.follow_start / self.dt - 1e-9))
 
 
 @dataclass(frozen=True)
@@ -358,8 +369,12 @@ class SweepConfig:
     seeds: Tuple[int, ...] = tuple(range(10))
     models: Tuple[str, ...] = MODEL_KINDS
     horizons: Tuple[int, ...] = HORIZONS
+    # Perturbed replicas per run (SPEC "Sensitivity of a run to round-off"):
+    # replica r = 1..replicas starts from q_0 + d_r, see replica_offset.
+    replicas: int = 0
 
     def __post_init__(self):
+        _int_in("replicas", self.replicas, 0, 1000)
         seeds = _seq("seeds", self.seeds)
         for i, s in enumerate(seeds):
             _int_in(f"seeds[{i}]", s, 0, 2**63 - 1)
@@ -379,6 +394,20 @@ class SweepConfig:
         for i, n in enumerate(horizons):
             _int_in(f"horizons[{i}]", n, 1, 10000)
         _set(self, "horizons", horizons)
+
+
+REPLICA_SIGMA = 1e-9  # rad, standard deviation of a replica's start offset
+
+
+def replica_offset(seed: int, replica: int):
+    """d_r (6,) [rad]: replica ``replica`` of surface ``seed`` starts from
+    q_0 + d_r, d_r = numpy.random.default_rng(1000 seed + r).normal(0, 1e-9, 6);
+    replica 0 is the unperturbed run (zeros)."""
+    import numpy as np
+
+    if replica == 0:
+        return np.zeros(6)
+    return np.random.default_rng(1000 * seed + replica).normal(0.0, REPLICA_SIGMA, 6)
 
 
 def default_config() -> ExperimentConfig:

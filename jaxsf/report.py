@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 import os
 from typing import Dict, List, Optional, Sequence
 
@@ -27,7 +26,7 @@ def _plt():
     return plt
 
 
-CSV_COLUMNS = ["model", "horizon", "seed", "J", "rms_e1", "rms_e2", "rms_e3", "rms_e4", "rms_e5", "max_abs_u",
+CSV_COLUMNS = ["model", "horizon", "seed", "replica", "J", "J_follow", "rms_e1", "rms_e2", "rms_e3", "rms_e4", "rms_e5", "max_abs_u",
                "max_abs_qd", "max_abs_q", "n_converged", "n_max_iter", "n_nonfinite", "n_infeasible_start",
                "fallbacks", "mean_iterations", "max_iterations", "max_kkt"]
 
@@ -38,183 +37,94 @@ def results_csv(records: Sequence[Dict]) -> str:
     w = csv.writer(b)
     w.writerow(CSV_COLUMNS)
     for r in records:
-        w.writerow([r["model"], r["horizon"], r["seed"], repr(r["J"]), *[repr(v) for v in r["rms_e"]],
+        w.writerow([r["model"], r["horizon"], r["seed"], r.get("replica", 0), repr(r["J"]), repr(r["J_follow"]),
+                    *[repr(v) for v in r["rms_e"]],
                     repr(r["max_abs_u"]), repr(r["max_abs_qd"]), repr(r["max_abs_q"]), *r["status_counts"],
                     r["fallbacks"], repr(r["mean_iterations"]), r["max_iterations"], repr(r["max_kkt"])])
     return b.getvalue()
 
 
-def _table(records, models, horizons, seeds):
-    """J[model][horizon] -> array over seeds (NaN where missing)."""
-    idx = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in records}
-    return {m: {n: np.array([idx.get((m, n, s), np.nan) for s in seeds]) for n in horizons} for m in models}
+def _table(records, models, horizons, seeds, metric="J"):
+    """metric[model][horizon] -> array over seeds, the median over each
+    run's replicas (NaN where missing)."""
+    from jaxsf.claims import pooled
+
+    t = pooled(records, metric)
+    return {m: {n: np.array([t.get((m, n), {}).get(s, np.nan) for s in seeds]) for n in horizons} for m in models}
 
 
-def _sign_test_p(wins: int, n: int) -> float:
-    """One-sided exact binomial sign-test p-value P(X >= wins), X ~ Bin(n, 1/2)."""
-    if n == 0:
-        return 1.0
-    return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2.0 ** n
-
-
-def claims(records: Sequence[Dict], timing: Optional[Dict] = None, limits=(1.0, 1.0)) -> List[Dict]:
-    """Check the paper's five claims (SPEC) against the data.
-
-    Returns rows {claim, measured, holds} with ``holds`` True/False, or None
-    where the data needed are missing.  ``timing``: {"mpc": {model: {N:
-    {"median_ms", "p95_ms"}}}, "estimator": {model: {"median_ms", "p95_ms"}}}.
-    """
-    models = sorted({r["model"] for r in records})
-    horizons = sorted({r["horizon"] for r in records})
-    seeds = sorted({r["seed"] for r in records})
-    T = _table(records, models, horizons, seeds)
-    rows = []
-    # 1. RBFN < quadratic (paired over surfaces and horizons, sign test).
-    if "rbfn" in T and "quadratic" in T:
-        a = np.concatenate([T["rbfn"][n] for n in horizons])
-        b = np.concatenate([T["quadratic"][n] for n in horizons])
-        ok = np.isfinite(a) & np.isfinite(b)
-        wins = int(np.sum(a[ok] < b[ok]))
-        p = _sign_test_p(wins, int(ok.sum()))
-        ratio = float(np.median(a[ok] / b[ok]))
-        rows.append({"claim": "1. RBFN gives a significantly lower J than the quadratic model",
-                     "measured": f"RBFN lower in {wins}/{int(ok.sum())} pairs, median J_rbfn/J_quad = {ratio:.3g}, "
-                                 f"sign-test p = {p:.2g}",
-                     "holds": bool(p < 0.05 and ratio < 1.0)})
-    else:
-        rows.append({"claim": "1. RBFN gives a significantly lower J than the quadratic model",
-                     "measured": "needs both models", "holds": None})
-    # 2. Ground truth lowest.
-    if "ground_truth" in T and len(models) > 1:
-        others = [m for m in models if m != "ground_truth"]
-        g = np.concatenate([T["ground_truth"][n] for n in horizons])
-        o = np.min(np.stack([np.concatenate([T[m][n] for n in horizons]) for m in others]), axis=0)
-        ok = np.isfinite(g) & np.isfinite(o)
-        wins = int(np.sum(g[ok] <= o[ok]))
-        rows.append({"claim": "2. The ground truth gives the lowest J",
-                     "measured": f"lowest in {wins}/{int(ok.sum())} (surface, horizon) pairs",
-                     "holds": bool(wins == int(ok.sum()))})
-    else:
-        rows.append({"claim": "2. The ground truth gives the lowest J", "measured": "needs ground truth and another model",
-                     "holds": None})
-    # 3. J decreases with the horizon, with diminishing returns (median over surfaces).
-    if len(horizons) >= 3:
-        parts, holds = [], True
-        for m in models:
-            med = np.array([np.nanmedian(T[m][n]) for n in horizons])
-            mono = int(np.sum(np.diff(med) <= 0))
-            half = len(horizons) // 2
-            first = med[0] - med[half]
-            second = med[half] - med[-1]
-            dim = first > second
-            holds &= bool(mono == len(horizons) - 1 and dim)
-            parts.append(f"{MODEL_LABELS.get(m, m)}: median J non-increasing in {mono}/{len(horizons) - 1} steps, "
-                         f"drop N={horizons[0]}->{horizons[half]} {first:.3g} vs N={horizons[half]}->{horizons[-1]} "
-                         f"{second:.3g}")
-        rows.append({"claim": "3. J decreases with the horizon, with diminishing returns", "measured": "; ".join(parts),
-                     "holds": holds})
-    else:
-        rows.append({"claim": "3. J decreases with the horizon, with diminishing returns",
-                     "measured": "needs >= 3 horizons", "holds": None})
-    # 4. Every solve converges, feasible; limits never exceeded.
-    n_steps = sum(sum(r["status_counts"]) for r in records)
-    n_conv = sum(r["status_counts"][0] for r in records)
-    u_max = max(r["max_abs_u"] for r in records)
-    qd_max = max(r["max_abs_qd"] for r in records)
-    fb = sum(r["fallbacks"] for r in records)
-    rows.append({"claim": "4. Every MPC solve converges to a feasible solution; acceleration limits never exceeded",
-                 "measured": f"{n_conv}/{n_steps} solves converged (KKT <= tol), {fb} fallbacks, max|u| = {u_max:.12g}, "
-                             f"max|qd| = {qd_max:.12g}",
-                 "holds": bool(n_conv == n_steps and u_max <= limits[0] + 1e-12 and qd_max <= limits[1] + 1e-12)})
-    # 5. Compute times.
-    if timing and timing.get("mpc"):
-        worst = max(v["p95_ms"] for m in timing["mpc"].values() for v in m.values())
-        est = timing.get("estimator", {})
-        worst_e = max((v["p95_ms"] for v in est.values()), default=float("nan"))
-        e_txt = f"worst p95 estimator {worst_e:.3g} ms" if est else "estimator not timed (sims.bench_estimator)"
-        rows.append({"claim": "5. MPC time < 10 ms per step; estimator < 5 ms",
-                     "measured": f"worst p95 MPC {worst:.3g} ms, {e_txt} "
-                                 f"({timing.get('machine', 'this machine')})",
-                     "holds": bool(worst < 10.0 and (not est or worst_e < 5.0))})
-    else:
-        rows.append({"claim": "5. MPC time < 10 ms per step; estimator < 5 ms",
-                     "measured": f"no single-instance timing given ({BENCH_HINT})", "holds": None})
-    return rows
-
-
-def claims_table(rows: Sequence[Dict]) -> str:
-    """Plain-text table of :func:`claims` rows."""
-    out = []
-    for r in rows:
-        h = {True: "HOLDS", False: "DOES NOT HOLD", None: "n/a"}[r["holds"]]
-        out.append(f"{h:14s} {r['claim']}\n{'':14s}   {r['measured']}")
-    return "\n".join(out)
-
-
-def fig5(records: Sequence[Dict], path: str) -> None:
-    """Fig. 5: J against horizon for each model, median with min-max and IQR bands over surfaces."""
+def fig5(records: Sequence[Dict], path: str, follow_start: float = 2.0) -> None:
+    """Fig. 5: J (left) and J_follow (right) against the horizon for each
+    model: median over surfaces with IQR and min-max bands (each surface's
+    replicas pooled by their median)."""
     plt = _plt()
     models = [m for m in ("quadratic", "rbfn", "ground_truth") if any(r["model"] == m for r in records)]
     horizons = sorted({r["horizon"] for r in records})
     seeds = sorted({r["seed"] for r in records})
-    T = _table(records, models, horizons, seeds)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for m in models:
-        A = np.stack([T[m][n] for n in horizons])
-        med = np.nanmedian(A, 1)
-        ax.fill_between(horizons, np.nanmin(A, 1), np.nanmax(A, 1), color=MODEL_COLORS[m], alpha=0.12)
-        ax.fill_between(horizons, np.nanpercentile(A, 25, 1), np.nanpercentile(A, 75, 1), color=MODEL_COLORS[m],
-                        alpha=0.25)
-        ax.plot(horizons, med, "o-", color=MODEL_COLORS[m], label=MODEL_LABELS[m])
-    ax.set_xlabel("horizon N [steps of 10 ms]")
-    ax.set_ylabel("closed-loop J")
-    ax.set_yscale("log")
-    ax.set_title(f"J against horizon ({len(seeds)} surfaces: median, IQR, range)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, metric, label in ((axs[0], "J", "closed-loop J"),
+                              (axs[1], "J_follow", f"J_follow (t >= {follow_start:g} s)")):
+        T = _table(records, models, horizons, seeds, metric)
+        for m in models:
+            A = np.stack([T[m][n] for n in horizons])
+            ax.fill_between(horizons, np.nanmin(A, 1), np.nanmax(A, 1), color=MODEL_COLORS[m], alpha=0.12)
+            ax.fill_between(horizons, np.nanpercentile(A, 25, 1), np.nanpercentile(A, 75, 1),
+                            color=MODEL_COLORS[m], alpha=0.25)
+            ax.plot(horizons, np.nanmedian(A, 1), "o-", color=MODEL_COLORS[m], label=MODEL_LABELS[m])
+        ax.set_xlabel("horizon N [steps of 10 ms]")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"J and J_follow against the horizon ({len(seeds)} surfaces: median, IQR, range)")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
-# How to get the single-instance timing that Fig. 6 and claim 5 need: the
-# sweep's batched programs cannot time one solve.
-BENCH_HINT = "python -m sims.bench_mpc --out DIR, then the sweep again: finished runs are loaded"
-
-
 def fig6(timing: Optional[Dict], path: str) -> None:
-    """Fig. 6: single-instance MPC compute time per step against horizon.
+    """Fig. 6: single-instance compute time per control step against the
+    horizon, MPC solve (median and worst p95 over the runs) and estimator
+    update (median, dashed level per model), against the 10 ms sample time.
 
-    ``timing`` as :func:`claims` takes it (``sims.sweep.load_timing``); None
-    or without an "mpc" table: the axes say how to measure it instead."""
+    ``timing``: :func:`jaxsf.claims.timing_from_records`, optionally with a
+    "fatrop" table {model: {N: {"median_ms"}}} drawn beside it; None: the
+    axes say that the sweep was not timed (a vmapped, batched sweep)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     if not (timing and timing.get("mpc")):
-        ax.text(0.5, 0.3, "no single-instance timing given:\n" + BENCH_HINT.replace(", then", ",\nthen"),
+        ax.text(0.5, 0.3, "no single-instance timing: the sweep ran its runs batched\n"
+                "(claim 5 and Fig. 6 come from a run-by-run sweep, --lanes 1)",
                 transform=ax.transAxes, ha="center", va="center", fontsize=8,
                 bbox=dict(facecolor="white", edgecolor="0.6"))
         ax.set_xlim(0, 55)
-        ax.set_ylim(0.1, 1000)
+        ax.set_ylim(0.01, 100)
     else:
-        for m, per in timing["mpc"].items():
+        def rows(per):
             ns = sorted(int(n) for n in per)
-            med = [per[str(n) if str(n) in per else n]["median_ms"] for n in ns]
-            p95 = [per[str(n) if str(n) in per else n]["p95_ms"] for n in ns]
-            ax.plot(ns, med, "o-", color=MODEL_COLORS.get(m), label=f"{MODEL_LABELS.get(m, m)} median")
-            ax.plot(ns, p95, "--", color=MODEL_COLORS.get(m), alpha=0.7, label=f"{MODEL_LABELS.get(m, m)} p95")
-        if timing.get("fatrop"):
-            for m, per in timing["fatrop"].items():
-                ns = sorted(int(n) for n in per)
-                ax.plot(ns, [per[str(n) if str(n) in per else n]["median_ms"] for n in ns], "x:",
-                        color=MODEL_COLORS.get(m), label=f"FATROP {MODEL_LABELS.get(m, m)}")
+            return ns, [per[str(n) if str(n) in per else n] for n in ns]
+
+        for m, per in timing["mpc"].items():
+            ns, rs = rows(per)
+            ax.plot(ns, [r["median_ms"] for r in rs], "o-", color=MODEL_COLORS.get(m),
+                    label=f"MPC {MODEL_LABELS.get(m, m)} median")
+            ax.plot(ns, [r["p95_ms"] for r in rs], "--", color=MODEL_COLORS.get(m), alpha=0.7,
+                    label=f"MPC {MODEL_LABELS.get(m, m)} worst p95")
+        for m, r in (timing.get("estimator") or {}).items():
+            ax.axhline(r["median_ms"], color=MODEL_COLORS.get(m), ls=":", lw=1.2,
+                       label=f"estimator {MODEL_LABELS.get(m, m)} median")
+        for m, per in (timing.get("fatrop") or {}).items():
+            ns, rs = rows(per)
+            ax.plot(ns, [r["median_ms"] for r in rs], "x:", color=MODEL_COLORS.get(m),
+                    label=f"FATROP {MODEL_LABELS.get(m, m)} median")
     ax.axhline(10.0, color="k", lw=0.8, ls="-.", label="sample time 10 ms")
     ax.set_xlabel("horizon N")
-    ax.set_ylabel("MPC time per step [ms]")
+    ax.set_ylabel("compute time per control step [ms]")
     ax.set_yscale("log")
-    ax.set_title("MPC compute time (single instance, warm-started, converged)"
+    ax.set_title("compute time per step (single instance, warm-started, converged)"
                  + (f"\n{timing.get('machine')}" if timing and timing.get("machine") else ""), fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -258,8 +168,11 @@ def fig4(height, path_xy: np.ndarray, path: str, title: str = "") -> None:
     plt.close(fig)
 
 
-def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: float = 1.0, dt: float = 0.01) -> None:
-    """Per-run traces: task errors, inputs and joint velocities against their limits, solver iterations."""
+def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: float = 1.0, dt: float = 0.01,
+                 follow_start: float = 2.0) -> None:
+    """Per-run traces: task errors, inputs and joint velocities against their
+    limits, solver iterations; a dotted line at ``follow_start`` [s] marks
+    where J_follow begins."""
     plt = _plt()
     t = dt * (1 + np.arange(np.asarray(log.e).shape[0]))
     fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
@@ -280,6 +193,10 @@ def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: fl
     axs[3].plot(t, np.asarray(log.mpc_iterations), "k.", ms=2)
     axs[3].set_ylabel("MPC iterations")
     axs[3].set_xlabel("t [s]")
+    for ax in axs:
+        ax.axvline(follow_start, color="0.4", ls=":", lw=1.0)
+    axs[0].text(follow_start, 1.0, " J_follow from here", transform=axs[0].get_xaxis_transform(), fontsize=7,
+                va="bottom", color="0.3")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

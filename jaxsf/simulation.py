@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import estimation, implicit, models, plants, sensor, solver, tasks
+from jaxsf import clock, estimation, implicit, models, plants, sensor, solver, tasks
 from jaxsf.config import ExperimentConfig
 from jaxsf.ocp import OCPStatic, make_data
 from jaxsf.surfaces import BSpline, SurfaceFrame
@@ -48,6 +48,10 @@ class LoopStatic(NamedTuple):
     # warm-started LM chain has derivatives that grow exponentially with the
     # steps (~1e25 after 30), so its exact gradient is useless for tuning.
     detach_estimate: bool = False
+    # Read the wall clock around the estimator update and the MPC solve
+    # (jaxsf.clock), logged as StepLog.est_time / mpc_time.  Single-instance
+    # times where the loop runs unbatched (the CPU sweep runs run by run).
+    timed: bool = False
 
     @property
     def ocp(self) -> OCPStatic:
@@ -67,7 +71,9 @@ class RunParams(NamedTuple):
     the loop is the fault-free program); est_mu: optional () estimator
     regularisation mu replacing cfg.estimator's mu_quad / mu_rbf (traced,
     so it can be tuned); model: () int32 index of the run's surface model in
-    :data:`jaxsf.models.KINDS`, for LoopStatic.kind "mixed" (None otherwise).
+    :data:`jaxsf.models.KINDS`, for LoopStatic.kind "mixed" (None otherwise);
+    q0_offset: optional (6,) [rad] added to the start pose's joint angles
+    (a replica's d_r, :func:`jaxsf.config.replica_offset`; None: none).
     """
 
     spline: BSpline
@@ -80,6 +86,7 @@ class RunParams(NamedTuple):
     faults: object = None
     est_mu: object = None
     model: object = None
+    q0_offset: object = None
 
 
 class LoopState(NamedTuple):
@@ -110,6 +117,8 @@ class StepLog(NamedTuple):
     tau_peak: jnp.ndarray = None  # (6,) peak |joint torque| in the step [N m], NaN without a torque model
     fault: jnp.ndarray = None  # () int32 jaxsf.faults.FAULT_* bits injected into this step's scan (0: none)
     n_gated: jnp.ndarray = None  # () int32 scan points the estimator's outlier gate rejected
+    est_time: jnp.ndarray = None  # () s, wall time of the estimator update (LoopStatic.timed; NaN otherwise)
+    mpc_time: jnp.ndarray = None  # () s, wall time of the MPC solve (LoopStatic.timed; NaN otherwise)
 
 
 def _scan(static: LoopStatic, run: RunParams, x, key):
@@ -138,6 +147,8 @@ def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     with the first scan repeated, the first estimate, a cold MPC start."""
     cfg = static.cfg
     x0, ik_res = tasks.start_state(run.spline, run.frame, cfg)
+    if run.q0_offset is not None:
+        x0 = x0.at[:6].add(run.q0_offset)
     key, sk = jax.random.split(run.key)
     sc, _ = _faulty_scan(static, run, x0, sk, jnp.asarray(0))
     if static.kind == models.MIXED:
@@ -166,8 +177,11 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
         prev = s.est
         if static.differentiable and static.detach_estimate:
             prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
-        stepped = estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
-                                            fixed_iter=static.differentiable)
+        def update(prev, sc):
+            return estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
+                                             fixed_iter=static.differentiable)
+
+        stepped, est_time = clock.timed(update, prev, sc) if static.timed else (update(prev, sc), jnp.nan)
         est = jax.tree.map(lambda a, b: jnp.where(s.k == 0, a, b), s.est, stepped)
     with jax.named_scope("sf_mpc"):
         data = make_data(s.x, est.params, run.frame, run.task, static.horizon, run.horizon)
@@ -175,8 +189,13 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
         if static.differentiable:
             warm = jax.lax.stop_gradient(warm)
             sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)
+            mpc_time = jnp.nan
         else:
-            sol, status, stats = solver.solve(st, cfg.mpc, data, warm)
+            def mpc(data, warm):
+                return solver.solve(st, cfg.mpc, data, warm)
+
+            (sol, status, stats), mpc_time = (clock.timed(mpc, data, warm) if static.timed
+                                              else (mpc(data, warm), jnp.nan))
         u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
         # A failed solve is not a warm start: keep the shifted previous plan.
         sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
@@ -191,7 +210,7 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
         cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
     log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
                   est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate),
-                  fault, est.n_gated)
+                  fault, est.n_gated, jnp.asarray(est_time, jnp.float64), jnp.asarray(mpc_time, jnp.float64))
     return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual, pstate), log
 
 
@@ -211,19 +230,22 @@ def closed_loop(static: LoopStatic, run: RunParams, n_steps: int | None = None):
 
 def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizon: int, seed: int = 0,
              task: tasks.TaskParams | None = None, plant=None, sensor=None, faults=None,
-             model: str | None = None) -> RunParams:
+             model: str | None = None, q0_offset=None) -> RunParams:
     """RunParams for one run with the configuration's task parameters
     (``faults``: a jaxsf.faults.FaultParams, or None for none; ``model``:
-    the run's surface model for a "mixed" loop, None otherwise)."""
+    the run's surface model for a "mixed" loop, None otherwise;
+    ``q0_offset``: (6,) start offset [rad] of a replica, None for none)."""
     return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,
                      jnp.asarray(horizon), jax.random.PRNGKey(seed), plant, sensor, faults,
-                     model=None if model is None else jnp.asarray(models.kind_index(model), jnp.int32))
+                     model=None if model is None else jnp.asarray(models.kind_index(model), jnp.int32),
+                     q0_offset=None if q0_offset is None else jnp.asarray(q0_offset, jnp.float64))
 
 
 class RunSummary(NamedTuple):
     """Per-run metrics of SPEC "What is measured per run"."""
 
-    J: jnp.ndarray  # () closed-loop objective
+    J: jnp.ndarray  # () closed-loop objective, sum over all steps of dt [e^T W e + lam u^T u]
+    J_follow: jnp.ndarray  # () the same sum over the steps k >= follow_step (t_k >= follow_start)
     rms_e: jnp.ndarray  # (5,) RMS of each true task error
     max_abs_u: jnp.ndarray  # ()
     max_abs_qd: jnp.ndarray  # ()
@@ -234,13 +256,20 @@ class RunSummary(NamedTuple):
     max_iterations: jnp.ndarray  # ()
     max_kkt: jnp.ndarray  # ()
     peak_torque: jnp.ndarray  # (6,) peak |joint torque| over the run [N m] (NaN without a torque model)
+    # Per-step wall times [ms] of LoopStatic.timed loops (NaN when not timed):
+    # median, 95th percentile and maximum over the run's steps.
+    mpc_ms: jnp.ndarray  # (3,) MPC solve
+    est_ms: jnp.ndarray  # (3,) estimator update
 
 
-def summarize(log: StepLog) -> RunSummary:
-    """Metrics from a StepLog with a leading step axis."""
+def summarize(log: StepLog, follow_step: int) -> RunSummary:
+    """Metrics from a StepLog with a leading step axis; ``follow_step``
+    (static, :attr:`jaxsf.config.SimConfig.follow_step`) is the first step
+    counted in J_follow."""
     codes = jnp.arange(4)
     return RunSummary(
         J=jnp.sum(log.cost),
+        J_follow=jnp.sum(log.cost[follow_step:]),
         rms_e=jnp.sqrt(jnp.mean(log.e ** 2, axis=0)),
         max_abs_u=jnp.max(jnp.abs(log.u)),
         max_abs_qd=jnp.max(jnp.abs(log.x[:, 6:])),
@@ -251,4 +280,14 @@ def summarize(log: StepLog) -> RunSummary:
         max_iterations=jnp.max(log.mpc_iterations),
         max_kkt=jnp.max(log.mpc_kkt),
         peak_torque=(jnp.full(6, jnp.nan) if log.tau_peak is None else jnp.max(log.tau_peak, axis=0)),
+        mpc_ms=_time_stats(log.mpc_time),
+        est_ms=_time_stats(log.est_time),
     )
+
+
+def _time_stats(t):
+    """(median, p95, max) [ms] of per-step times ``t`` [s]; NaN when absent."""
+    if t is None:
+        return jnp.full(3, jnp.nan)
+    ms = 1e3 * t
+    return jnp.stack([jnp.median(ms), jnp.percentile(ms, 95.0), jnp.max(ms)])

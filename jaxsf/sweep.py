@@ -64,7 +64,7 @@ import numpy as np
 from jaxsf import models as models_mod
 from jaxsf import simulation as sim
 from jaxsf import solver
-from jaxsf.config import ExperimentConfig, SweepConfig
+from jaxsf.config import ExperimentConfig, SweepConfig, replica_offset
 from jaxsf.surfaces import make_bspline, surface_frame
 
 STRATEGIES = ("pad", "group", "bucket")
@@ -106,13 +106,19 @@ def horizon_buckets(horizons: Sequence[int], strategy: str) -> List[Tuple[int, .
 
 
 class RunKey(NamedTuple):
+    """One run: surface ``seed``, surface ``model``, MPC ``horizon`` and
+    ``replica`` (0: the unperturbed run; r >= 1 starts from q_0 + d_r,
+    :func:`jaxsf.config.replica_offset`)."""
+
     seed: int
     model: str
     horizon: int
+    replica: int = 0
 
     @property
     def name(self) -> str:
-        return f"{self.model}_N{self.horizon:02d}_s{self.seed}"
+        base = f"{self.model}_N{self.horizon:02d}_s{self.seed}"
+        return base if self.replica == 0 else f"{base}_r{self.replica}"
 
 
 class Group(NamedTuple):
@@ -138,21 +144,23 @@ def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
 
 
 def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant: str = "double_integrator",
-         exclude: Sequence[RunKey] = (), sensor: str = "exact", mixed: bool = False) -> List[Group]:
+         exclude: Sequence[RunKey] = (), sensor: str = "exact", mixed: bool = False,
+         timed: bool = False) -> List[Group]:
     """Split the sweep into batches ("pad": one per model; "group": one per
     model and horizon; "bucket": one per model and horizon bucket, see
     :func:`horizon_buckets`), each padded to the largest horizon among its
     unfinished runs.  ``sensor``: "exact" or a name from :func:`sensor_name`.
     ``mixed``: the models share their batches (one per horizon set, with
     LoopStatic.kind "mixed", each run's model as data, see
-    :mod:`jaxsf.models`): a third of the programs to compile."""
+    :mod:`jaxsf.models`): a third of the programs to compile.  ``timed``:
+    the loops read the wall clock around the estimator and the MPC
+    (LoopStatic.timed)."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     skip = set(exclude)
     groups = []
     for models in ([sweep.models] if mixed else [(m,) for m in sweep.models]):
-        keys = [RunKey(s, model, n) for model in models for n in sweep.horizons for s in sweep.seeds]
-        keys = [k for k in keys if k not in skip]
+        keys = [k for k in all_keys(sweep) if k.model in models and k not in skip]
         if not keys:
             continue
         buckets = {}
@@ -162,10 +170,10 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant
                 buckets[max(k.horizon for k in ks)] = ks
         for n_pad, ks in sorted(buckets.items()):
             if mixed:
-                static = sim.LoopStatic(models_mod.MIXED, n_pad, cfg, plant, sensor)
+                static = sim.LoopStatic(models_mod.MIXED, n_pad, cfg, plant, sensor, timed=timed)
             else:
                 est = dataclasses.replace(cfg.estimator, model=models[0])
-                static = sim.LoopStatic(models[0], n_pad, cfg.replace(estimator=est), plant, sensor)
+                static = sim.LoopStatic(models[0], n_pad, cfg.replace(estimator=est), plant, sensor, timed=timed)
             groups.append(Group(static, tuple(ks)))
     return groups
 
@@ -192,7 +200,7 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
         frame = surface_frame(cfg.surface)
         runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
                              sensor=jnp.asarray(list(seeds).index(k.seed)) if ray else None,
-                             model=k.model if mixed else None)
+                             model=k.model if mixed else None, q0_offset=replica_offset(k.seed, k.replica))
                 for k in group.keys]
         mult = n_pad_to or _n_devices()
         while len(runs) % mult:
@@ -338,18 +346,20 @@ def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> st
     return hashlib.sha256((text + plant + extra).encode()).hexdigest()[:16]
 
 
-SUMMARY_FIELDS = ("J", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",
-                  "mean_iterations", "max_iterations", "max_kkt", "peak_torque")
+SUMMARY_FIELDS = ("J", "J_follow", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",
+                  "mean_iterations", "max_iterations", "max_kkt", "peak_torque", "mpc_ms", "est_ms")
 
 
 def run_record(key: RunKey, summary: sim.RunSummary, fingerprint: str, extra: Dict | None = None) -> Dict:
     """A JSON-ready record of one finished run."""
-    rec = {"seed": key.seed, "model": key.model, "horizon": key.horizon, "fingerprint": fingerprint}
+    rec = {"seed": key.seed, "model": key.model, "horizon": key.horizon, "replica": key.replica,
+           "fingerprint": fingerprint}
     for f in SUMMARY_FIELDS:
         v = np.asarray(getattr(summary, f))
         rec[f] = v.tolist() if v.ndim else v.item()
-    # No torque model: null, not NaN (NaN is not JSON and NaN != NaN).
-    rec["peak_torque"] = [None if not np.isfinite(t) else t for t in rec["peak_torque"]]
+    # No torque model or no timing: null, not NaN (NaN is not JSON and NaN != NaN).
+    for f in ("peak_torque", "mpc_ms", "est_ms"):
+        rec[f] = [None if not np.isfinite(t) else t for t in rec[f]]
     if extra:
         rec.update(extra)
     return rec
@@ -376,25 +386,27 @@ def validate_record(rec) -> Dict:
 
     if not isinstance(rec, dict):
         raise ValueError(f"run record must be a JSON object, got {type(rec).__name__}")
-    for f in ("seed", "model", "horizon", "fingerprint") + SUMMARY_FIELDS:
+    for f in ("seed", "model", "horizon", "replica", "fingerprint") + SUMMARY_FIELDS:
         if f not in rec:
             raise ValueError(f"run record lacks field {f!r}")
-    j = rec["J"]
-    try:
-        j_ok = _number(j) and np.isfinite(float(j)) and j >= 0
-    except OverflowError:  # an integer beyond the float range
-        j_ok = False
-    if not j_ok:
-        raise ValueError(f"run record field 'J' must be a finite non-negative number, got {j!r}")
+    for f in ("J", "J_follow"):
+        j = rec[f]
+        try:
+            j_ok = _number(j) and np.isfinite(float(j)) and j >= 0
+        except OverflowError:  # an integer beyond the float range
+            j_ok = False
+        if not j_ok:
+            raise ValueError(f"run record field {f!r} must be a finite non-negative number, got {j!r}")
     if not isinstance(rec["rms_e"], list) or len(rec["rms_e"]) != 5 or not all(map(_number, rec["rms_e"])):
         raise ValueError("run record field 'rms_e' must be a list of 5 numbers")
-    pt = rec["peak_torque"]
-    if not isinstance(pt, list) or len(pt) != 6 or not all(v is None or _number(v) for v in pt):
-        raise ValueError("run record field 'peak_torque' must be a list of 6 numbers or nulls (no torque model)")
+    for f, n, why in (("peak_torque", 6, "no torque model"), ("mpc_ms", 3, "not timed"), ("est_ms", 3, "not timed")):
+        v = rec[f]
+        if not isinstance(v, list) or len(v) != n or not all(x is None or _number(x) for x in v):
+            raise ValueError(f"run record field {f!r} must be a list of {n} numbers or nulls ({why})")
     if not isinstance(rec["status_counts"], list) or len(rec["status_counts"]) != 4 or not all(
             map(_count, rec["status_counts"])):
         raise ValueError("run record field 'status_counts' must be a list of 4 integers")
-    for f in ("seed", "horizon", "fallbacks", "max_iterations"):
+    for f in ("seed", "horizon", "replica", "fallbacks", "max_iterations"):
         if not _count(rec[f]):
             raise ValueError(f"run record field {f!r} must be a non-negative integer, got {rec[f]!r}")
     for f in ("max_abs_u", "max_abs_qd", "max_abs_q", "mean_iterations", "max_kkt"):
@@ -437,7 +449,7 @@ class RunStore:
         if rec["fingerprint"] != self.fingerprint:
             self.problems.append(f"{p}: from another configuration; recomputing")
             return None
-        if (rec["seed"], rec["model"], rec["horizon"]) != tuple(key):
+        if (rec["seed"], rec["model"], rec["horizon"], rec["replica"]) != tuple(key):
             self.problems.append(f"{p}: holds another run; recomputing")
             return None
         return rec
@@ -518,7 +530,9 @@ class SweepResult(NamedTuple):
 
 
 def all_keys(sweep: SweepConfig) -> List[RunKey]:
-    return [RunKey(s, m, n) for m in sweep.models for n in sweep.horizons for s in sweep.seeds]
+    """Every run of the sweep, ordered by model, horizon, seed, replica."""
+    return [RunKey(s, m, n, r) for m in sweep.models for n in sweep.horizons for s in sweep.seeds
+            for r in range(sweep.replicas + 1)]
 
 
 def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600, mixed: bool = False) -> List[SweepConfig]:
@@ -538,7 +552,7 @@ def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600, mixed: bo
     Deterministic.
     """
     groups = [sweep.models] if mixed else [(m,) for m in sweep.models]
-    tasks = [SweepConfig(seeds=sweep.seeds, models=ms, horizons=hs) for ms in groups
+    tasks = [SweepConfig(seeds=sweep.seeds, models=ms, horizons=hs, replicas=sweep.replicas) for ms in groups
              for hs in horizon_buckets(sweep.horizons, strategy)]
 
     return sorted(tasks, key=lambda t: task_cost(t, n_steps), reverse=True)
@@ -550,7 +564,7 @@ def task_cost(task: SweepConfig, n_steps: int = 600) -> float:
         base = 0.3 + 0.25 * n
         return {"quadratic": base, "ground_truth": 1.2 * base}.get(model, 1.2 * base + 0.5)
 
-    return 20.0 + len(task.seeds) * n_steps * 1e-3 * sum(per_step_ms(m, n) for m in task.models
+    return 20.0 + len(task.seeds) * (task.replicas + 1) * n_steps * 1e-3 * sum(per_step_ms(m, n) for m in task.models
                                                          for n in task.horizons)
 
 
@@ -620,7 +634,8 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
               chunk_steps: int = 50, plant: str = "double_integrator", progress: bool = True,
               save_traces: bool = True, max_chunks: int | None = None, sensor: str = "exact",
               lanes: int | None = None, checkpoint: str = "checkpoint.npz",
-              mixed: bool | None = None, program_cache: str | None = None) -> SweepResult:
+              mixed: bool | None = None, program_cache: str | None = None,
+              timed: bool | None = None) -> SweepResult:
     """Run every run of ``sweep`` not already finished under ``out_dir``.
 
     All unfinished runs advance together, ``chunk_steps`` control steps per
@@ -638,6 +653,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     :func:`default_mixed`.  Results do not depend on it beyond round-off.
     ``program_cache``: folder of exported (traced) programs, see
     :func:`jaxsf.export_cache.cached_program`; None: trace every time.
+    ``timed``: log the single-instance estimator and MPC times of every
+    step (LoopStatic.timed; records' ``est_ms``/``mpc_ms``); None: when the
+    runs go one by one (``lanes`` = 1), where a step's time is one run's.
     """
     import time
 
@@ -652,6 +670,9 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         raise ValueError(f"mixed must be True, False or None, got {mixed!r}")
     if not isinstance(lanes, int) or isinstance(lanes, bool) or lanes < 0:
         raise ValueError(f"lanes must be an integer >= 0 (0: vmap all runs), got {lanes!r}")
+    timed = lanes == 1 if timed is None else timed
+    if not isinstance(timed, bool):
+        raise ValueError(f"timed must be True, False or None, got {timed!r}")
     chunk = min(chunk_steps, n_steps)
     while n_steps % chunk:
         chunk -= 1
@@ -664,7 +685,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         if rec is not None:
             done[k] = rec
     groups = plan(sweep, cfg, strategy, plant, exclude=list(done), sensor=sensor_name(sensor, sweep, cfg),
-                  mixed=mixed) if len(done) < len(keys) else []
+                  mixed=mixed, timed=timed) if len(done) < len(keys) else []
     t0 = time.perf_counter()
     compile_s = records_s = 0.0
     chunk_s = []
@@ -737,7 +758,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
         with ThreadPoolExecutor(max_workers=8) as pool:
             writes = []
             for g, glog in zip(groups, logs):
-                summaries = summarize_on_host(glog)
+                summaries = summarize_on_host(glog, cfg.sim.follow_step)
                 for i, k in enumerate(g.keys):
                     rec = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp)
                     log_i = jax.tree.map(lambda a: a[i], glog) if save_traces else None
@@ -753,10 +774,12 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                        records_s, tuple(chunk_s))
 
 
-_summarize_batch = jax.jit(jax.vmap(sim.summarize))
+@functools.partial(jax.jit, static_argnums=1)
+def _summarize_batch(logs, follow_step: int):
+    return jax.vmap(lambda lg: sim.summarize(lg, follow_step))(logs)
 
 
-def summarize_on_host(logs) -> sim.RunSummary:
+def summarize_on_host(logs, follow_step: int) -> sim.RunSummary:
     """:func:`jaxsf.simulation.summarize` of every run of a batch of host
     (numpy) logs with a leading run axis, as one jitted call on the CPU.
 
@@ -767,7 +790,7 @@ def summarize_on_host(logs) -> sim.RunSummary:
     one small program.
     """
     with on_host():
-        return jax.tree.map(np.asarray, _summarize_batch(logs))
+        return jax.tree.map(np.asarray, _summarize_batch(logs, follow_step))
 
 
 def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int, program_cache: str | None = None):
@@ -797,7 +820,9 @@ def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int, program_c
     inits = [program(make_init((g,), lanes), ((r,),), "init", g).call if not lanes else make_init((g,), lanes)
              for g, r in zip(groups, runs)]
     states = tuple(f((r,))[0] for f, r in zip(inits, runs))
-    advs = [program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", g)
+    # A timed loop holds host callbacks, which jax.export refuses: traced as usual.
+    advs = [cached_program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", "", None) if g.static.timed
+            else program(make_advance((g,), chunk, lanes), ((r,), (s,)), "advance", g)
             for g, r, s in zip(groups, runs, states)]
     logs_shape = [p.out_shapes[1][0] for p in advs]
     advs = [p.call for p in advs]

@@ -248,7 +248,7 @@ def run_one(key: RunKey, cfg: ExperimentConfig, n_steps: int, fp: str, on_step=N
                  fatrop_ms_max=float(1e3 * np.max(res.fatrop_s)), fatrop_total_s=float(np.sum(res.fatrop_s)),
                  jax_step_ms_median=jm, jax_step_ms_p95=jp95, setup_s=res.setup_s, wall_s=res.wall_s,
                  loadavg=list(os.getloadavg()))
-    return run_record(key, sim.summarize(res.log), fp, extra), res.log
+    return run_record(key, sim.summarize(res.log, cfg.sim.follow_step), fp, extra), res.log
 
 
 def run_keys(seeds: Sequence[int], models: Sequence[str], horizons: Sequence[int]) -> List[RunKey]:

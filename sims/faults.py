@@ -184,7 +184,8 @@ def main(argv=None):
         if args.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {args.steps}")
         base = jaxsf.default_config()
-        base = base.replace(sim=dataclasses.replace(base.sim, duration=args.steps * base.sim.dt),
+        base = base.replace(sim=dataclasses.replace(base.sim, duration=args.steps * base.sim.dt,
+                                                             follow_start=0.0),
                             mpc=dataclasses.replace(base.mpc, horizon=args.horizon),
                             estimator=dataclasses.replace(base.estimator, model=args.model))
         jaxsf.SweepConfig(seeds=tuple(args.seeds), models=(args.model,), horizons=(args.horizon,))  # validates

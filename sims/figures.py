@@ -82,11 +82,12 @@ def sweep_figures(out: str, records, timing, cfg, key, log) -> List[Job]:
     jobs = []
     if log is not None:
         jobs.append((fig4, (cfg, key, log, os.path.join(out, "fig4.png")), {}))
-    jobs += [(report.fig5, (records, os.path.join(out, "fig5.png")), {}),
+    jobs += [(report.fig5, (records, os.path.join(out, "fig5.png")), dict(follow_start=cfg.sim.follow_start)),
              (report.fig6, (timing, os.path.join(out, "fig6.png")), {})]
     if log is not None:
         jobs.append((report.trace_figure, (log, os.path.join(out, f"trace_{key.name}.png")),
-                     dict(title=key.name, u_max=cfg.robot.u_max, qd_max=cfg.robot.qd_max, dt=cfg.sim.dt)))
+                     dict(title=key.name, u_max=cfg.robot.u_max, qd_max=cfg.robot.qd_max, dt=cfg.sim.dt,
+                          follow_start=cfg.sim.follow_start)))
     return jobs
 
 

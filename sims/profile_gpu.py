@@ -298,7 +298,7 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
 
     cfg0 = config.default_config()
     cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, **mpc),
-                       sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt))
+                       sim=dataclasses.replace(cfg0.sim, duration=steps * cfg0.sim.dt, follow_start=0.0))
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
     sweep = config.SweepConfig(models=models, **({} if seeds is None else {"seeds": tuple(seeds)}))

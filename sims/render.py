@@ -109,7 +109,8 @@ def simulate(seed: int = 0, model: str = "rbfn", horizon: int = 10, duration: fl
     from jaxsf import surfaces, tasks
 
     cfg = jaxsf.default_config() if cfg is None else cfg
-    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration))
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration,
+                                                  follow_start=min(cfg.sim.follow_start, duration / 2)))
     spline = surfaces.make_bspline(seed, cfg.surface)
     frame = surfaces.surface_frame(cfg.surface)
     static = sim.LoopStatic(model, horizon, cfg)

@@ -66,6 +66,11 @@ def _parse(argv):
     p.add_argument("--models", nargs="+", default=None, choices=MODEL_KINDS)
     p.add_argument("--horizons", type=int, nargs="+", default=None, help=f"default {HORIZONS}")
     p.add_argument("--duration", type=float, default=None, help="seconds per run (default 6.0)")
+    p.add_argument("--follow-start", type=float, default=None,
+                   help="J_follow sums the steps from this time [s] on (default 2.0; 0.5 with --quick)")
+    p.add_argument("--replicas", type=int, default=0,
+                   help="perturbed replicas per run (start q_0 + d_r, d_r ~ N(0, 1e-9 rad)); claims pool each "
+                        "surface's replicas by their median (default 0)")
     p.add_argument("--amplitude", type=float, default=None, help="surface coefficient half-range [m] (0.05)")
     p.add_argument("--roughness", action="store_true", help="study amplitudes 0.025, 0.05, 0.10 m")
     p.add_argument("--strategy", default="auto", choices=("auto", "pad", "group", "bucket"),
@@ -81,7 +86,8 @@ def _parse(argv):
     p.add_argument("--sensor", default="exact", choices=("exact", "mjx-ray"),
                    help="laser: exact B-spline intersection (default) or mjx.ray against surface meshes")
     p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
-    p.add_argument("--bench", default=None, help="timing JSON of sims.bench_mpc for Fig. 6 and claim 5")
+    p.add_argument("--bench", default=None, help="bench_mpc.json of sims.bench_mpc: FATROP's times beside the "
+                                                 "sweep's own in Fig. 6")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
     add_solver_options(p)
     p.add_argument("--lanes", type=int, default=None,
@@ -103,6 +109,12 @@ def _parse(argv):
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.figure_workers is not None and args.figure_workers < 0:
         p.error(f"--figure-workers must be >= 0, got {args.figure_workers}")
+    if args.chunk < 1:
+        p.error(f"--chunk must be >= 1 control steps, got {args.chunk}")
+    if not 0 <= args.replicas <= 1000:
+        p.error(f"--replicas must be in [0, 1000], got {args.replicas}")
+    if args.bench is not None and not os.path.isfile(args.bench):
+        p.error(f"--bench {args.bench}: no such file")
     return args
 
 
@@ -116,12 +128,14 @@ def configs(args, amplitude=None):
     sweep = jaxsf.default_sweep()
     if args.quick:
         sweep = jaxsf.SweepConfig(seeds=(0, 1), models=sweep.models, horizons=(1, 5, 20))
-        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=1.0))
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=1.0, follow_start=0.5))
     sweep = jaxsf.SweepConfig(seeds=tuple(args.seeds) if args.seeds else sweep.seeds,
                               models=tuple(args.models) if args.models else sweep.models,
-                              horizons=tuple(args.horizons) if args.horizons else sweep.horizons)
-    if args.duration is not None:
-        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=args.duration))
+                              horizons=tuple(args.horizons) if args.horizons else sweep.horizons,
+                              replicas=args.replicas)
+    sim = {k: v for k, v in (("duration", args.duration), ("follow_start", args.follow_start)) if v is not None}
+    if sim:
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, **sim))
     amp = amplitude if amplitude is not None else args.amplitude
     if amp is not None:
         cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
@@ -137,34 +151,32 @@ def _plant_name(s: str) -> str:
     return s.replace("-", "_")
 
 
-def load_timing(path):
-    if path is None or not os.path.exists(path):
+def load_fatrop(path):
+    """FATROP's median solve times {model: {N: {"median_ms"}}} from the JSON
+    ``sims.bench_mpc --out`` writes (its latency rows), for Fig. 6; None
+    without a file."""
+    if path is None:
         return None
+    if not os.path.exists(path):
+        raise ValueError(f"--bench {path}: no such file")
     with open(path) as f:
         data = json.load(f)
-    if isinstance(data, dict) and "mpc" not in data and isinstance(data.get("latency"), list):
-        data = timing_from_bench(data)
-    if not isinstance(data, dict) or "mpc" not in data:
-        raise ValueError(f"{path}: not a timing file of sims.bench_mpc (no 'latency' rows or 'mpc' table)")
-    return data
-
-
-def timing_from_bench(bench: dict) -> dict:
-    """The {"mpc": {model: {N: {"median_ms", "p95_ms"}}}, "machine"} table of
-    report.claims/fig6 from the JSON ``sims.bench_mpc --out`` writes (its
-    jaxsf latency rows; the estimator is timed by sims.bench_estimator, not here)."""
-    mpc = {}
-    for row in bench["latency"]:
+    if not isinstance(data, dict) or not isinstance(data.get("latency"), list):
+        raise ValueError(f"--bench {path}: not a timing file of sims.bench_mpc (no 'latency' rows)")
+    out = {}
+    for row in data["latency"]:
         try:
-            model, n = str(row["model"]), int(row["N"])
-            med, p95 = float(row["jax_median_ms"]), float(row["jax_p95_ms"])
+            out.setdefault(str(row["model"]), {})[int(row["N"])] = {"median_ms": float(row["fatrop_median_ms"])}
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"bench_mpc latency row {row!r}: {exc}") from None
-        mpc.setdefault(model, {})[n] = {"median_ms": med, "p95_ms": p95}
-    m = bench.get("machine", {})
-    machine = f"{m.get('processor', '?')}, {m.get('cpu_count', '?')} CPUs, {m.get('backend', '?')}" if isinstance(
-        m, dict) else str(m)
-    return {"mpc": mpc, "machine": machine}
+            raise ValueError(f"--bench {path}: latency row {row!r}: {exc}") from None
+    return out
+
+
+def _machine() -> str:
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__}, one core per run"
 
 
 def _execution(args, sweep):
@@ -193,7 +205,7 @@ def one_sweep(args, cfg, sweep, out):
 
 
 def _one_sweep(args, cfg, sweep, out, figures):
-    from jaxsf import report
+    from jaxsf import claims, report
     from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                              run_sweep, sweep_tasks)
     import jax
@@ -250,9 +262,14 @@ def _one_sweep(args, cfg, sweep, out, figures):
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
-    timing = load_timing(args.bench or os.path.join(out, "bench_mpc.json"))
-    rows = report.claims(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
-    atomic_write_json(os.path.join(out, "claims.json"), rows)
+    timing = claims.timing_from_records(records, _machine())
+    fatrop = load_fatrop(args.bench)
+    if timing and fatrop:
+        timing["fatrop"] = fatrop
+    rows = claims.judge(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
+    spread = claims.replica_spread(records)
+    atomic_write_json(os.path.join(out, "claims.json"), {"claims": rows, "replica_spread": spread,
+                                                         "timing": timing, "follow_start_s": cfg.sim.follow_start})
     store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
     first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
     key = first
@@ -263,8 +280,12 @@ def _one_sweep(args, cfg, sweep, out, figures):
     n_proc = figures.render(sweep_figures(out, records, timing, cfg, key, log))
     print(f"post-processing {time.perf_counter() - t_post:.1f} s (figures in "
           + (f"{n_proc} process{'es' if n_proc > 1 else ''})" if n_proc else "this process)"))
+    if spread:
+        print()
+        print("replica spread (per surface: max over replicas of |J_r / median_r J - 1|):")
+        print(claims.spread_table(spread))
     print()
-    print(report.claims_table(rows))
+    print(claims.table(rows))
     return records, rows
 
 

@@ -128,7 +128,7 @@ def test_run_sweep_with_program_cache_equals_without_and_skips_tracing(tmp_path,
     cache, cold and loaded, equal those without it in every field, and the
     loaded run never traces the closed loop."""
     cfg = jaxsf.default_config()
-    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.1))
+    cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.1, follow_start=0.05))
     sweep = jaxsf.SweepConfig(seeds=(0,), models=("quadratic", "rbfn"), horizons=(1, 3))
     kw = dict(chunk_steps=5, progress=False, lanes=0, mixed=True, save_traces=False)
     ref = sw.run_sweep(sweep, cfg, str(tmp_path / "ref"), **kw)

@@ -35,7 +35,7 @@ def _pixels(path):
 
 
 def _records():
-    return [{"model": m, "horizon": n, "seed": s, "J": 1.0 + n + s + (m == "rbfn")}
+    return [{"model": m, "horizon": n, "seed": s, "J": 1.0 + n + s + (m == "rbfn"), "J_follow": 0.5 + s + (m == "rbfn")}
             for m in ("quadratic", "rbfn") for n in (1, 5) for s in (0, 1)]
 
 

@@ -16,7 +16,7 @@ import jax
 import jaxsf
 from jaxsf import sweep as sw
 cfg = jaxsf.default_config()
-cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.05))
+cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.05, follow_start=0.02))
 sweep = jaxsf.SweepConfig(seeds=(0, 1, 2), models=("ground_truth",), horizons=(1, 2))
 res = sw.run_sweep(sweep, cfg, sys.argv[1], chunk_steps=5, progress=False)
 print(json.dumps({"devices": len(jax.devices()), "records": res.records}))

@@ -17,7 +17,7 @@ from jaxsf.surfaces import make_bspline, surface_frame
 
 def _cfg(duration):
     cfg = jaxsf.default_config()
-    return cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration))
+    return cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration, follow_start=duration / 2))
 
 
 def test_plan_pad_and_group():
@@ -345,9 +345,9 @@ def test_host_summaries_equal_per_run_summaries_and_chunk_times(tmp_path):
     np.testing.assert_array_equal(np.asarray(runs.horizon), [k.horizon for k in group.keys])
     _, (logs,) = sw.make_advance((group,), 15, lanes=1)((runs,), sw.make_init((group,), 1)((runs,)))
     logs = jax.tree.map(np.asarray, logs)
-    batch = sw.summarize_on_host(logs)
+    batch = sw.summarize_on_host(logs, cfg.sim.follow_step)
     for i in range(len(group.keys)):
-        one = sim.summarize(jax.tree.map(lambda a: a[i], logs))
+        one = sim.summarize(jax.tree.map(lambda a: a[i], logs), cfg.sim.follow_step)
         for f in one._fields:
             want = np.asarray(getattr(one, f))
             if want.dtype.kind == "f":
@@ -363,42 +363,35 @@ def test_validate_record_rejects_garbage():
         sw.validate_record([1, 2])
     with pytest.raises(ValueError, match="lacks field"):
         sw.validate_record({"seed": 0})
-    good = {"seed": 0, "model": "rbfn", "horizon": 1, "fingerprint": "x", "J": 1.0, "rms_e": [0.0] * 5,
-            "max_abs_u": 0.0, "max_abs_qd": 0.0, "max_abs_q": 0.0, "status_counts": [1, 0, 0, 0], "fallbacks": 0,
-            "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0, "peak_torque": [0.0] * 6}
+    good = {"seed": 0, "model": "rbfn", "horizon": 1, "replica": 0, "fingerprint": "x", "J": 1.0, "J_follow": 0.5,
+            "rms_e": [0.0] * 5, "max_abs_u": 0.0, "max_abs_qd": 0.0, "max_abs_q": 0.0, "status_counts": [1, 0, 0, 0],
+            "fallbacks": 0, "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0, "peak_torque": [0.0] * 6,
+            "mpc_ms": [1.0, 2.0, 3.0], "est_ms": [None] * 3}
     assert sw.validate_record(dict(good)) == good
-    for bad in ({"J": float("nan")}, {"J": -1.0}, {"J": True}, {"rms_e": [0.0]}, {"status_counts": "x"}):
+    for bad in ({"J": float("nan")}, {"J": -1.0}, {"J": True}, {"J_follow": -1.0}, {"replica": -1},
+                {"rms_e": [0.0]}, {"status_counts": "x"}, {"mpc_ms": [1.0, 2.0]}, {"est_ms": ["a"] * 3}):
         with pytest.raises(ValueError):
             sw.validate_record({**good, **bad})
 
 
-def test_sweep_reads_the_timing_json_bench_mpc_writes(tmp_path):
+def test_sweep_reads_fatrop_times_from_the_json_bench_mpc_writes(tmp_path):
     """`sims.sweep --bench` takes the file `sims.bench_mpc --out` writes (its
-    'latency' rows) and turns it into report.claims' timing table; a file of
-    neither format is a ValueError naming what is missing."""
-    from sims.sweep import load_timing
+    'latency' rows) for FATROP's line in Fig. 6; a file without latency rows
+    is a ValueError naming them."""
+    from sims.sweep import load_fatrop
 
-    rows = [{"model": "rbfn", "N": 10, "jax_median_ms": 2.0, "jax_p95_ms": 3.0},
-            {"model": "rbfn", "N": 20, "jax_median_ms": 4.0, "jax_p95_ms": 12.0}]
+    rows = [{"model": "rbfn", "N": 10, "fatrop_median_ms": 2.0}, {"model": "rbfn", "N": 20, "fatrop_median_ms": 4.0}]
     p = tmp_path / "bench_mpc.json"
-    p.write_text(json.dumps({"machine": {"processor": "x86_64", "cpu_count": 2, "backend": "cpu"}, "latency": rows}))
-    t = load_timing(str(p))
-    assert t["mpc"] == {"rbfn": {10: {"median_ms": 2.0, "p95_ms": 3.0}, 20: {"median_ms": 4.0, "p95_ms": 12.0}}}
-    from jaxsf import report
-    rec = {"seed": 0, "model": "rbfn", "horizon": 10, "J": 1.0, "status_counts": [1, 0, 0, 0], "max_abs_u": 0.5,
-           "max_abs_qd": 0.5, "fallbacks": 0}
-    c5 = report.claims([rec], t)[-1]
-    assert c5["holds"] is False and "12" in c5["measured"]  # worst p95 12 ms > 10 ms
-    assert "estimator not timed" in c5["measured"] and "nan" not in c5["measured"]
-    t["estimator"] = {"rbfn": {"median_ms": 1.0, "p95_ms": 2.5}}
-    assert "worst p95 estimator 2.5 ms" in report.claims([rec], t)[-1]["measured"]
-    for none in (None, {}, {"mpc": {}}):  # no timing: not judged, and says how to measure it
-        c5 = report.claims([rec], none)[-1]
-        assert c5["holds"] is None and "sims.bench_mpc --out" in c5["measured"]
+    p.write_text(json.dumps({"machine": {"processor": "x86_64"}, "latency": rows}))
+    assert load_fatrop(str(p)) == {"rbfn": {10: {"median_ms": 2.0}, 20: {"median_ms": 4.0}}}
+    assert load_fatrop(None) is None
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"latency": "x"}))
     with pytest.raises(ValueError, match="latency"):
-        load_timing(str(bad))
+        load_fatrop(str(bad))
+    bad.write_text(json.dumps({"latency": [{"model": "rbfn"}]}))
+    with pytest.raises(ValueError, match="fatrop_median_ms"):
+        load_fatrop(str(bad))
 
 
 @settings(max_examples=60, deadline=None)
