@@ -163,10 +163,22 @@ def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
                      plants.plant_init(static.plant, run.plant, x0))
 
 
-def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
-    """One control step; returns (next state, StepLog)."""
+class Prepared(NamedTuple):
+    """What a control step poses before its MPC solve (:func:`loop_prepare`)."""
+
+    est: estimation.EstimatorState  # the estimate the MPC uses this step
+    data: object  # jaxsf.ocp.OCPData of this step's OCP
+    warm: solver.Solution  # its warm start: the previous solution, shifted
+    key: jnp.ndarray  # the loop's PRNG key after this step's split
+    n_valid: jnp.ndarray  # () valid laser points of this step's scan
+    fault: jnp.ndarray  # () int32 FAULT_* bits injected into the scan
+    est_time: jnp.ndarray  # () s, the estimator update's wall time (LoopStatic.timed), else NaN
+
+
+def loop_prepare(static: LoopStatic, run: RunParams, s: LoopState) -> Prepared:
+    """The first part of a control step: scan, estimator update and the OCP
+    (measured state, estimate, warm start)."""
     cfg = static.cfg
-    st = static.ocp
     key, sk = jax.random.split(s.key)
     # The named scopes (sf_*) label the HLO ops by stage for profiles
     # (sims.profile_gpu trace); they change no numbers.
@@ -177,6 +189,7 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
         prev = s.est
         if static.differentiable and static.detach_estimate:
             prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
+
         def update(prev, sc):
             return estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
                                              fixed_iter=static.differentiable)
@@ -188,17 +201,34 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
         warm = solver.shift(s.sol, run.horizon)
         if static.differentiable:
             warm = jax.lax.stop_gradient(warm)
-            sol, status, stats = implicit.solve(st, cfg.mpc, data, warm)
-            mpc_time = jnp.nan
-        else:
-            def mpc(data, warm):
-                return solver.solve(st, cfg.mpc, data, warm)
+    return Prepared(est, data, warm, key, jnp.sum(sc.valid), fault, jnp.asarray(est_time, jnp.float64))
 
-            (sol, status, stats), mpc_time = (clock.timed(mpc, data, warm) if static.timed
-                                              else (mpc(data, warm), jnp.nan))
-        u, fb = solver.safe_input(st, s.x, sol, status, warm.U[0])
+
+def loop_solve(static: LoopStatic, data, warm: solver.Solution):
+    """The MPC solve of a step: (solution, status, stats, wall time [s] or
+    NaN when the loop is not timed).  :func:`jaxsf.solver.solve`, or its
+    implicitly differentiated form for a differentiable loop."""
+    st, cfg = static.ocp, static.cfg
+    with jax.named_scope("sf_mpc"):
+        if static.differentiable:
+            return (*implicit.solve(st, cfg.mpc, data, warm), jnp.float64(jnp.nan))
+
+        def mpc(data, warm):
+            return solver.solve(st, cfg.mpc, data, warm)
+
+        (sol, status, stats), t = clock.timed(mpc, data, warm) if static.timed else (mpc(data, warm), jnp.nan)
+        return sol, status, stats, jnp.asarray(t, jnp.float64)
+
+
+def loop_finish(static: LoopStatic, run: RunParams, s: LoopState, p: Prepared, sol, status, stats, mpc_time):
+    """The last part of a control step: the safe input, the plant and the
+    step's record against the true surface; returns (next state, StepLog)."""
+    cfg = static.cfg
+    st = static.ocp
+    with jax.named_scope("sf_mpc"):
+        u, fb = solver.safe_input(st, s.x, sol, status, p.warm.U[0])
         # A failed solve is not a warm start: keep the shifted previous plan.
-        sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), warm, sol)
+        sol = jax.tree.map(lambda a, b: jnp.where(fb, a, b), p.warm, sol)
     with jax.named_scope("sf_plant"):
         x_next, pstate = plants.plant_advance(static.plant, run.plant, s.pstate, s.x, u, cfg.sim.dt)
         ev = tasks.task_params(cfg.task)
@@ -208,10 +238,19 @@ def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
 
             e = faults.true_errors(run.faults, e, x_next, run.frame, cfg)
         cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
+    est = p.est
     log = StepLog(x_next, u, e, cost, status, stats.iterations, stats.kkt, stats.objective, fb,
-                  est.status, est.iterations, jnp.sum(sc.valid), plants.peak_torque(static.plant, pstate),
-                  fault, est.n_gated, jnp.asarray(est_time, jnp.float64), jnp.asarray(mpc_time, jnp.float64))
-    return LoopState(x_next, est, sol, key, s.k + 1, s.ik_residual, pstate), log
+                  est.status, est.iterations, p.n_valid, plants.peak_torque(static.plant, pstate),
+                  p.fault, est.n_gated, p.est_time, mpc_time)
+    return LoopState(x_next, est, sol, p.key, s.k + 1, s.ik_residual, pstate), log
+
+
+def loop_step(static: LoopStatic, run: RunParams, s: LoopState):
+    """One control step, :func:`loop_prepare`, :func:`loop_solve` and
+    :func:`loop_finish` in turn; returns (next state, StepLog)."""
+    p = loop_prepare(static, run, s)
+    sol, status, stats, mpc_time = loop_solve(static, p.data, p.warm)
+    return loop_finish(static, run, s, p, sol, status, stats, mpc_time)
 
 
 def loop_advance(static: LoopStatic, run: RunParams, s: LoopState, n_steps: int):

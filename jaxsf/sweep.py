@@ -527,6 +527,19 @@ class SweepResult(NamedTuple):
     # first is in compile_s): the device's time per chunk unless the host's
     # copying and checkpointing falls behind it.
     chunk_s: Tuple[float, ...] = ()
+    resumed_from: int = 0  # control steps restored from the checkpoint (0: started from the start)
+    chunks: int = 0  # chunks of control steps computed in this call
+
+
+# Record fields that hold wall times, not results: they differ from run to run
+# of the same computation.
+TIMING_FIELDS = ("mpc_ms", "est_ms")
+
+
+def without_timing(rec: Dict) -> Dict:
+    """A run record without its wall-time fields (:data:`TIMING_FIELDS`):
+    what two runs of the same computation must agree on."""
+    return {k: v for k, v in rec.items() if k not in TIMING_FIELDS}
 
 
 def all_keys(sweep: SweepConfig) -> List[RunKey]:
@@ -689,7 +702,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     t0 = time.perf_counter()
     compile_s = records_s = 0.0
     chunk_s = []
-    computed = 0
+    computed = resumed = n_chunks = 0
     if groups:
         runs = tuple(build_runs(g, cfg, seeds=sweep.seeds) for g in groups)
         ck_path = os.path.join(out_dir, checkpoint)
@@ -711,6 +724,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
                 store.problems.append(msg)
         elif meta is not None:
             store.problems.append(f"{ck_path}: checkpoint from another sweep or unreadable; starting over")
+        resumed = steps_done
         bar = tqdm(total=n_steps, initial=steps_done, desc=f"sweep ({sum(len(g.keys) for g in groups)} runs)",
                    unit="step", disable=not progress)
         n_chunks = 0
@@ -725,7 +739,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             if n_chunks >= n_todo:
                 bar.close()
                 return SweepResult([done[k] for k in keys if k in done], 0, time.perf_counter() - t0, compile_s,
-                                   store.problems, 0.0, tuple(chunk_s))
+                                   store.problems, 0.0, tuple(chunk_s), resumed, n_chunks)
             n_chunks += 1
             states, new_logs = pending
             jax.block_until_ready(new_logs)
@@ -771,7 +785,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
             os.unlink(ck_path)
         records_s = time.perf_counter() - t_rec
     return SweepResult([done[k] for k in keys], computed, time.perf_counter() - t0, compile_s, store.problems,
-                       records_s, tuple(chunk_s))
+                       records_s, tuple(chunk_s), resumed, n_chunks)
 
 
 @functools.partial(jax.jit, static_argnums=1)

@@ -9,11 +9,11 @@ solved by FATROP through :mod:`jaxsf.reference.casadi_ocp` (tol
 ``cfg.mpc.tol`` = 1e-9 on the objective scaled by ``cfg.mpc.obj_scale`` =
 1e4, SPEC "Convergence"; at most 500 iterations; non-jit CasADi SX), not by
 :func:`jaxsf.solver.solve`.  Scan, estimator, OCP data, safe input, plant and
-cost are jaxsf's own: the two jitted halves of
-:class:`sims.closed_loop_states.SteppedLoop` (``_prepare_impl``,
-``_finish_impl``) are called around the FATROP solve, here jitted with the
-run's arrays as arguments so one compilation serves every seed of a
-(model, horizon).
+cost are jaxsf's own: :func:`jaxsf.simulation.loop_prepare` and
+:func:`jaxsf.simulation.loop_finish`, the parts of the closed loop's step
+around its solve, are called around the FATROP solve, jitted with the run's
+arrays as arguments so one compilation serves every seed of a (model,
+horizon).
 
 Warm start: FATROP's own previous plan shifted by
 :func:`jaxsf.reference.casadi_ocp.shift_warm` (primal only; step 0 starts
@@ -55,7 +55,6 @@ import json  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from types import SimpleNamespace  # noqa: E402
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence  # noqa: E402
 
 import jax  # noqa: E402
@@ -68,7 +67,6 @@ from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig, SweepConfig  #
 from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,  # noqa: E402
                          plan, run_record)
 from jaxsf.surfaces import make_bspline, surface_frame  # noqa: E402
-from sims.closed_loop_states import SteppedLoop  # noqa: E402
 
 PLANT = "double_integrator"
 FATROP_MAX_ITER = 500  # casadi_ocp.get_solver's default
@@ -79,12 +77,6 @@ FALLBACK = "shifted previous plan u_0 (jaxsf.solver.safe_input fallback, clipped
 # The closed loop
 # --------------------------------------------------------------------------
 
-def _bound(static: sim.LoopStatic, run: sim.RunParams):
-    """The ``self`` SteppedLoop's halves read (``.static``, ``.run``), with the
-    run traced instead of baked into the program."""
-    return SimpleNamespace(static=static, run=run)
-
-
 @functools.partial(jax.jit, static_argnums=0)
 def _init(static, run):
     return sim.loop_init(static, run)
@@ -92,12 +84,12 @@ def _init(static, run):
 
 @functools.partial(jax.jit, static_argnums=0)
 def _prepare(static, run, s):
-    return SteppedLoop._prepare_impl(_bound(static, run), s)
+    return sim.loop_prepare(static, run, s)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _finish(static, run, s, est, warm, key, n_valid, sol, status, stats):
-    return SteppedLoop._finish_impl(_bound(static, run), s, est, warm, key, n_valid, sol, status, stats)
+def _finish(static, run, s, p, sol, status, stats):
+    return sim.loop_finish(static, run, s, p, sol, status, stats, np.float64(np.nan))
 
 
 def _ref():
@@ -174,7 +166,8 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
     zero = lambda m: np.zeros((N, m))  # noqa: E731
     for k in range(n):
         t0 = time.perf_counter()
-        est, data, warm, key, n_valid = _prepare(static, run, s)
+        p = _prepare(static, run, s)
+        data = p.data
         x0 = np.asarray(data.x0)
         t1 = time.perf_counter()
         fwarm = None if plan_ is None else ref.shift_warm(plan_, dt)
@@ -189,8 +182,7 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
                              np.float64(r["obj"]), np.int32(0))
         # Any failure: a status safe_input does not accept, so it applies warm.U[0]
         # (the shifted previous plan's u_0) and the shifted plan is kept.
-        s, log = _finish(static, run, s, est, warm, key, n_valid, sol,
-                         np.int32(solver.CONVERGED if ok else solver.NONFINITE), stats)
+        s, log = _finish(static, run, s, p, sol, np.int32(solver.CONVERGED if ok else solver.NONFINITE), stats)
         log = jax.tree.map(np.asarray, log._replace(mpc_status=np.int32(code)))
         t_jax[k] = (t1 - t0) + (time.perf_counter() - t2)
         t_fat[k] = r["wall_time_s"]

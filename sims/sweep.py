@@ -1,34 +1,19 @@
-"""The 270-run sweep (SPEC "The sweep"): ``python -m sims.sweep [--quick] [--out DIR]``.
+"""The 270-run sweep (docs/scenario.md, "The sweep"): ``python -m sims.sweep [--quick] [--out DIR]``.
 
-Writes DIR/results.csv, DIR/results.json, DIR/fig4.png, DIR/fig5.png,
-DIR/fig6.png, DIR/trace_<run>.png and prints the paper's claims table; the
-figures are drawn by processes started before the sweep computes on a GPU or
-a CPU of >= 8 cores (``--figure-workers``, :mod:`sims.figures`).
-Finished runs live under DIR/runs (one JSON + one NPZ each); an interrupted
-sweep resumes from DIR/checkpoint.npz when rerun with the same command.
+Writes DIR/results.csv, DIR/results.json, DIR/claims.json, DIR/fig4.png,
+DIR/fig5.png, DIR/fig6.png and DIR/trace_<run>.png, and prints the claims
+table (:mod:`jaxsf.claims`).  Finished runs live under DIR/runs (one JSON +
+one NPZ each); an interrupted sweep resumes from its checkpoints when rerun
+with the same command.  ``--replicas K`` adds K perturbed replicas of every
+run and prints their spread.
 
-``--roughness`` runs the whole sweep at amplitudes 0.025, 0.05 and 0.10 m
-(DIR/amp_<A>/...) and prints which model and horizon suit which surface.
-
-Execution defaults follow the backend.  CPU: one worker process per core,
-pinned to it (DIR/workers/w<i>.log, .json; :func:`worker_cpus`), one program per horizon bucket
-holding all three models (``--strategy bucket``: N <= 5 and 6..20 share a padded
-program; ``--mixed on``: the model is data, see jaxsf.sweep), runs one
-after another (``--lanes 1``), Riccati QP solves.  Measured on a 2-core
-x86_64 CPU, 270 runs from an empty compilation cache: 286.7 s (5 programs,
-XLA:CPU's elemental emitter and YNNPACK fusions off, see jaxsf/__init__.py);
-one program per model and bucket (``--mixed off``, 15 programs) took 384.4 s
-with the MLIR emitters (226.2 s with a warm cache); 727 s with one program per
-(model, horizon) and YNNPACK on; about 2 h (extrapolated from its first 50
-steps) for one process vmapping each model's 90 padded runs.  GPU: one
-process, one vmapped program of all 270 runs (``--strategy pad --lanes 0
---mixed on``), the fused Riccati kernel for the QP solves (``--kkt-solver
-fused``, the "auto" choice on an NVIDIA GPU); one NVIDIA H200, empty cache:
-74.7 s (68.0 s computed), warm cache 62.0 s (56.0 s computed); with
-``--kkt-solver condensed`` on that card (session 7) 82.9 s and 105.4 s
-computed (two runs), warm 74.0 s; one program per model (``--mixed off``)
-142.5 s (one H100, session 5: 144.3 s; three worker processes sharing the
-GPU: 158.1 s, so the default stays one process).
+Execution follows the backend.  CPU: one worker process per core, pinned to
+it (DIR/workers/w<i>.log, .json), one program per horizon bucket holding all
+three models (the model is data, see :mod:`jaxsf.sweep`), runs one after
+another, so every step's estimator and MPC times are single-instance times
+(claim 5, Fig. 6).  GPU: one process, one vmapped program of all runs, the
+fused Riccati kernel for the QP steps.  The measured times of both are in
+docs/benchmarks.md.
 """
 from __future__ import annotations
 

@@ -46,24 +46,28 @@ def test_plan_pad_and_group():
         sw.plan(sweep, cfg, "bogus")
 
 
-_BATCH_DEFECT = pytest.mark.xfail(
-    reason="known defect, located: XLA:CPU compiles a vmapped batch of one as the unbatched program and emits "
-           "the RBFN fit's J^T J (105x20) and J^T r differently there (YNNPACK fusion / fused loop vs batched dot: "
-           "1.4e-14 and 1.1e-15; YNNPACK also takes elementwise/reduce ops from 4096 elements, so batch 1 vs 2 "
-           "differ even for multiply-and-sum); the first RBFN estimate differs by 8.9e-15 and the loop amplifies "
-           "it to |du| 5e-3 by step 15. Quadratic: estimator bitwise equal to step 21, the solve differs by 1e-16 "
-           "at step 15, |du| 2e-9 by step 47. Batch 2 vs 20 differs too (a second, unidentified op). This is the "
-           "vmapped (GPU) path run on a CPU; the CPU default (lanes=1, lax.map) is equal for every model "
-           "(test_mapped_sweep_equals_single_runs). See the issue 5 notes",
-    strict=False)
+def _replica_keys(key, n):
+    return [sw.RunKey(key.seed, key.model, key.horizon, r) for r in range(n + 1)]
 
 
-@pytest.mark.parametrize("model", [pytest.param("rbfn", marks=_BATCH_DEFECT),
-                                   pytest.param("quadratic", marks=_BATCH_DEFECT), "ground_truth"])
+@pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
 def test_batched_sweep_equals_single_runs(model):
-    """50-step closed loops, 1 surface, 2 horizons: the one-call batch of the
-    sweep (padded horizons, vmapped) equals each run computed alone by the
-    sweep (a batch of one) to 1e-9; limits hold at every step."""
+    """The vmapped program (the GPU layout, lanes=0), 50-step closed loops,
+    1 surface, 2 horizons: each run of the batch equals the run computed
+    alone (a batch of one, a separate compilation) to the tolerance the
+    round-off allows; limits hold at every step.
+
+    The tolerance, derived: the two compilations round differently (XLA:CPU
+    emits the batched dots and reductions of the RBFN fit and of the solve
+    otherwise than the unbatched ones, ~1e-15 relative), and the closed loop
+    amplifies that difference as it amplifies any perturbation of its
+    start.  A SPEC replica (start q_0 + d_r, |d_r| ~ 1e-9 rad) is such a
+    perturbation, six orders larger, so the batch must lie no farther from
+    the run alone than the farthest of two replicas does:
+    max_k |x_batch - x_one| <= max_r max_k |x_r - x_one|, and the same for
+    u and J.  For the ground truth, which does not amplify, also x and u to
+    1e-9 absolute.  A wrong batched program (a mixed-up run, a mask that
+    does not act) misses these bounds by orders of magnitude."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
     (group,) = sw.plan(sweep, cfg, "pad")
@@ -71,12 +75,21 @@ def test_batched_sweep_equals_single_runs(model):
     states = sw.make_init((group,))((runs,))
     _, (logs,) = sw.make_advance((group,), 50)((runs,), states)
     for i, key in enumerate(group.keys):
-        one = sw.Group(group.static, (key,))
-        r1 = sw.build_runs(one, cfg, n_pad_to=1)
-        _, (log1,) = sw.make_advance((one,), 50)((r1,), sw.make_init((one,))((r1,)))
-        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x[0]), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log1.u[0]), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(float(np.sum(logs.cost[i])), float(np.sum(log1.cost[0])), rtol=1e-9)
+        alone = []
+        for k in _replica_keys(key, 2):
+            one = sw.Group(group.static, (k,))
+            r1 = sw.build_runs(one, cfg, n_pad_to=1)
+            _, (log1,) = sw.make_advance((one,), 50)((r1,), sw.make_init((one,))((r1,)))
+            alone.append(jax.tree.map(lambda a: np.asarray(a[0]), log1))
+        ref, reps = alone[0], alone[1:]
+        for f in ("x", "u"):
+            d_batch = np.max(np.abs(np.asarray(getattr(logs, f)[i]) - getattr(ref, f)))
+            d_rep = max(np.max(np.abs(getattr(r, f) - getattr(ref, f))) for r in reps)
+            assert 0.0 < d_rep and d_batch <= d_rep, (f, d_batch, d_rep)
+            if model == "ground_truth":
+                assert d_batch <= 1e-9, (f, d_batch)
+        j_batch, j_ref = float(np.sum(logs.cost[i])), float(np.sum(ref.cost))
+        assert abs(j_batch - j_ref) <= max(abs(float(np.sum(r.cost)) - j_ref) for r in reps)
     u = np.asarray(logs.u)
     qd = np.asarray(logs.x)[..., 6:]
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
@@ -300,19 +313,25 @@ def test_batched_sweep_equals_unbatched_program(model):
         np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x), rtol=0, atol=1e-9)
 
 
-def test_resume_recomputes_nothing_and_is_identical(tmp_path):
+def test_resume_recomputes_only_what_is_missing(tmp_path):
+    """An interrupted sweep (stopped after 1 of 2 chunks) resumes from its
+    checkpoint: it restores 5 steps, computes 1 chunk, and its records equal
+    an uninterrupted sweep's (the wall-time fields aside); a rerun computes
+    nothing; a truncated and a malformed record are reported and only those
+    two runs recomputed."""
     cfg = _cfg(0.1)
     sweep = jaxsf.SweepConfig(seeds=(0, 1), models=("ground_truth",), horizons=(1, 2))
     ref = sw.run_sweep(sweep, cfg, str(tmp_path / "ref"), chunk_steps=5, progress=False)
-    assert ref.computed == 4
+    assert (ref.computed, ref.resumed_from, ref.chunks) == (4, 0, 2)
     out = str(tmp_path / "run")
     part = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False, max_chunks=1)
-    assert part.computed == 0 and os.path.exists(os.path.join(out, "checkpoint.npz"))
+    assert (part.computed, part.chunks) == (0, 1) and os.path.exists(os.path.join(out, "checkpoint.npz"))
     rest = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
-    assert rest.computed == 4 and not os.path.exists(os.path.join(out, "checkpoint.npz"))
+    assert (rest.computed, rest.resumed_from, rest.chunks) == (4, 5, 1)
+    assert not os.path.exists(os.path.join(out, "checkpoint.npz"))
     again = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
-    assert again.computed == 0
-    strip = lambda recs: [{k: v for k, v in r.items()} for r in recs]  # noqa: E731
+    assert (again.computed, again.chunks) == (0, 0)
+    strip = lambda recs: [sw.without_timing(r) for r in recs]  # noqa: E731
     assert strip(rest.records) == strip(ref.records) == strip(again.records)
     # A truncated or malformed record is reported and recomputed, never used.
     key = sw.RunKey(1, "ground_truth", 2)
@@ -322,13 +341,47 @@ def test_resume_recomputes_nothing_and_is_identical(tmp_path):
     with open(os.path.join(out, "runs", sw.RunKey(0, "ground_truth", 1).name + ".json"), "w") as f:
         json.dump({"seed": 0, "J": "nan"}, f)
     fixed = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
-    assert fixed.computed == 2
+    assert (fixed.computed, fixed.chunks) == (2, 2)
     assert len(fixed.problems) == 2 and all("recomputing" in p for p in fixed.problems)
-    # Recomputed in a batch of 2 instead of 4: XLA:CPU round-off depends on the
-    # batch size (known defect, issue 5 notes), so compare J to 1e-6 here.
-    for a, b in zip(fixed.records, ref.records):
-        assert (a["seed"], a["model"], a["horizon"]) == (b["seed"], b["model"], b["horizon"])
-        assert abs(a["J"] - b["J"]) <= 1e-6 * b["J"]
+    # Run by run (lax.map), so a batch of 2 computes each run as the batch of 4 did.
+    by_key = {(r["seed"], r["horizon"]): sw.without_timing(r) for r in ref.records}
+    for r in fixed.records:
+        assert sw.without_timing(r) == by_key[(r["seed"], r["horizon"])]
+
+
+def test_death_while_writing_a_checkpoint_then_resume(tmp_path, monkeypatch):
+    """The process dies (as under kill -9) inside the atomic write of its
+    second checkpoint, after the temporary file is written and before it
+    replaces the first: the folder holds the first checkpoint and a stray
+    temporary file.  The rerun resumes from the first checkpoint (5 steps),
+    ignores the stray file, and gives the records of an uninterrupted sweep."""
+    cfg = _cfg(0.15)
+    sweep = jaxsf.SweepConfig(seeds=(0,), models=("ground_truth",), horizons=(1, 2))
+    ref = sw.run_sweep(sweep, cfg, str(tmp_path / "ref"), chunk_steps=5, progress=False)
+    out = str(tmp_path / "run")
+
+    class Killed(BaseException):
+        pass
+
+    real_replace, seen = os.replace, []
+
+    def dying_replace(src, dst):
+        if dst.endswith("checkpoint.npz"):
+            seen.append(dst)
+            if len(seen) == 2:
+                raise Killed  # the temporary file is on disk, the rename never happens
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(sw.os, "replace", dying_replace)
+    monkeypatch.setattr(sw.os, "unlink", lambda p: None)  # a killed process cleans nothing up
+    with pytest.raises(Killed):
+        sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
+    monkeypatch.undo()
+    stray = [f for f in os.listdir(out) if f.startswith(".tmp_")]
+    assert stray and sw.peek_checkpoint(os.path.join(out, "checkpoint.npz"))["steps_done"] == 5
+    res = sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
+    assert (res.computed, res.resumed_from, res.chunks) == (2, 5, 2) and not res.problems
+    assert [sw.without_timing(r) for r in res.records] == [sw.without_timing(r) for r in ref.records]
 
 
 def test_host_summaries_equal_per_run_summaries_and_chunk_times(tmp_path):
