@@ -495,3 +495,16 @@ def test_pick_task_splits_the_cpu_buckets_evenly():
     assert pick_task({f"t{i}": float(i) for i in range(12)}, 0.0, [0.0] * 7) == "t11"  # 8^11: longest
     with pytest.raises(ValueError):
         pick_task({}, 0.0, [])
+
+
+def test_atomic_writes_are_readable_like_any_new_file(tmp_path):
+    """A result written atomically gets the permissions of a file opened
+    the ordinary way (0666 less the umask), not mkstemp's 0600."""
+    import stat
+
+    sw.atomic_write_json(str(tmp_path / "a.json"), {"x": 1})
+    with open(tmp_path / "b.json", "w") as f:
+        f.write("{}")
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
+    assert mode(tmp_path / "a.json") == mode(tmp_path / "b.json")
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
