@@ -11,7 +11,9 @@ About 1 minute on a 2-core CPU (most of it compiling the JAX closed loop).
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi")
+from tests.refsolvers import require_casadi
+
+require_casadi("fatrop")
 
 import jax  # noqa: E402
 

@@ -9,7 +9,9 @@
 import numpy as np
 import pytest
 
-ca = pytest.importorskip("casadi")
+from tests.refsolvers import require_casadi
+
+ca = require_casadi("fatrop", "ipopt")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -31,7 +31,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-ca = pytest.importorskip("casadi")
+from tests.refsolvers import require_casadi
+
+ca = require_casadi("ipopt")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
