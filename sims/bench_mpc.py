@@ -28,37 +28,67 @@
    first model).  ``--batch-only`` skips 1 and 2 and needs no casadi, so it
    runs on the GPU machine.
 
-XLA runs single-threaded (set below, before jax is imported), as FATROP is.
+XLA runs single-threaded, as FATROP is: :func:`main` sets ``XLA_FLAGS``
+(:func:`single_thread_xla`) before the first JAX computation initialises the
+backend, which is when XLA reads them; importing this module changes nothing.
 The machine and the load average (the CPU may be shared) are printed.
 """
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import json
 import os
+import platform
+import sys
+import time
 
-_XLA_SINGLE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_SINGLE).strip()
+import jax
+import numpy as np
 
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import jaxsf  # noqa: F401  (float64)
+from jaxsf import solver, surfaces
+from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig
+from jaxsf.simulation import LoopStatic, make_run
+from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack
+from sims.common import add_solver_options, apply_solver_options
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+XLA_SINGLE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
-import jaxsf  # noqa: E402,F401  (float64)
-from jaxsf import solver, surfaces  # noqa: E402
-from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig  # noqa: E402
-from jaxsf.simulation import LoopStatic, make_run  # noqa: E402
-from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack  # noqa: E402
-from sims.common import add_solver_options, apply_solver_options  # noqa: E402
+
+def _backend_initialised() -> bool:
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def single_thread_xla() -> bool:
+    """Append :data:`XLA_SINGLE` to ``XLA_FLAGS`` (once) so that XLA:CPU runs
+    single-threaded.  XLA reads the flags when JAX initialises its backend (the
+    first computation, not ``import jax``), so this works only before that:
+    where the backend is already up it changes nothing and returns False.
+    Called by the command-line entry points, never at import: the flags would
+    otherwise leak into every later subprocess of the importing process."""
+    if _backend_initialised():
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    if XLA_SINGLE not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + XLA_SINGLE).strip()
+    return True
+
+
+def require_single_thread_xla() -> None:
+    """:func:`single_thread_xla`, or a note on stderr that the timings that
+    follow are not single-threaded (the backend was initialised earlier)."""
+    if not single_thread_xla():
+        print("note: JAX's backend was initialised before XLA_FLAGS could be set: XLA is not "
+              "single-threaded", file=sys.stderr)
 
 
 def machine() -> dict:
     return dict(platform=platform.platform(), processor=platform.processor() or platform.machine(),
                 cpu_count=os.cpu_count(), jax=jax.__version__, backend=jax.devices()[0].platform,
-                xla_flags=os.environ["XLA_FLAGS"], loadavg=list(os.getloadavg()))
+                xla_flags=os.environ.get("XLA_FLAGS", ""), loadavg=list(os.getloadavg()))
 
 
 def sample_steps(n_loop: int, k: int) -> np.ndarray:
@@ -200,6 +230,7 @@ def print_latency(rows):
 
 
 def main(argv=None):
+    require_single_thread_xla()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
     ap.add_argument("--models", nargs="+", default=list(MODEL_KINDS), choices=list(MODEL_KINDS))

@@ -43,30 +43,27 @@ runs' total wall time.
 """
 from __future__ import annotations
 
-# sims.bench_mpc sets XLA single-threaded before jax is imported (as FATROP
-# is); import it first.
-from sims import bench_mpc  # noqa: I001  (import order matters)
+import argparse
+import csv
+import functools
+import io
+import json
+import os
+import sys
+import time
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
 
-import argparse  # noqa: E402
-import csv  # noqa: E402
-import functools  # noqa: E402
-import io  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from typing import Callable, Dict, List, NamedTuple, Optional, Sequence  # noqa: E402
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-import jaxsf  # noqa: E402,F401  (float64)
-from jaxsf import simulation as sim  # noqa: E402
-from jaxsf import solver  # noqa: E402
-from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig, SweepConfig  # noqa: E402
-from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,  # noqa: E402
+import jaxsf  # noqa: F401  (float64)
+from jaxsf import simulation as sim
+from jaxsf import solver
+from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig, SweepConfig
+from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                          plan, run_record)
-from jaxsf.surfaces import make_bspline, surface_frame  # noqa: E402
+from jaxsf.surfaces import make_bspline, surface_frame
+from sims import bench_mpc
 
 PLANT = "double_integrator"
 FATROP_MAX_ITER = 500  # casadi_ocp.get_solver's default
@@ -392,6 +389,7 @@ def _parse(argv):
 
 
 def main(argv=None) -> int:
+    bench_mpc.require_single_thread_xla()  # as FATROP is
     args = _parse(sys.argv[1:] if argv is None else argv)
     cfg = ExperimentConfig()
     n = cfg.sim.n_steps if args.steps is None else args.steps
