@@ -11,6 +11,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -68,10 +69,10 @@ def test_config_garbage_gives_a_clear_value_error(cls, data):
 
 # ---------------------------------------------------------------- run records
 
-GOOD = {"seed": 0, "model": "rbfn", "horizon": 1, "fingerprint": "x", "J": 1.0, "rms_e": [0.0] * 5,
-        "max_abs_u": 0.5, "max_abs_qd": 0.5, "max_abs_q": 1.0, "status_counts": [1, 0, 0, 0], "fallbacks": 0,
-        "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0,
-        "peak_torque": [None] * 6}
+GOOD = {"seed": 0, "model": "rbfn", "horizon": 1, "replica": 0, "fingerprint": "x", "J": 1.0, "J_follow": 0.5,
+        "rms_e": [0.0] * 5, "max_abs_u": 0.5, "max_abs_qd": 0.5, "max_abs_q": 1.0, "status_counts": [1, 0, 0, 0],
+        "fallbacks": 0, "mean_iterations": 1.0, "max_iterations": 1, "max_kkt": 0.0,
+        "peak_torque": [None] * 6, "mpc_ms": [None] * 3, "est_ms": [None] * 3}
 
 JSON = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), st.just(10**400),
@@ -86,6 +87,13 @@ SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.just(10**40
 FLAT = st.one_of(SCALARS, st.lists(SCALARS, max_size=6), st.dictionaries(st.text(max_size=2), SCALARS, max_size=2))
 
 
+def test_good_record_has_the_fields_run_record_writes():
+    """GOOD is the base of the record tests below: a valid record with every
+    field jaxsf.sweep.run_record writes, so a bad field is the only fault."""
+    assert set(GOOD) == {"seed", "model", "horizon", "replica", "fingerprint", *sw.SUMMARY_FIELDS}
+    assert sw.validate_record(dict(GOOD)) == GOOD
+
+
 def _number(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -94,13 +102,15 @@ def _usable(rec):
     """A record that passed validation has the types run_record writes, and
     the report consumes it without error."""
     report.results_csv([rec])
-    assert _number(rec["J"]) and math.isfinite(rec["J"]) and rec["J"] >= 0
-    for f in ("seed", "horizon", "fallbacks", "max_iterations"):
+    for f in ("J", "J_follow"):
+        assert _number(rec[f]) and math.isfinite(rec[f]) and rec[f] >= 0, f
+    for f in ("seed", "horizon", "replica", "fallbacks", "max_iterations"):
         assert isinstance(rec[f], int) and not isinstance(rec[f], bool) and rec[f] >= 0, f
     for f in ("max_abs_u", "max_abs_qd", "max_abs_q", "mean_iterations", "max_kkt"):
         assert _number(rec[f]), f
     assert len(rec["rms_e"]) == 5 and all(map(_number, rec["rms_e"]))
-    assert len(rec["peak_torque"]) == 6 and all(v is None or _number(v) for v in rec["peak_torque"])
+    for f, n in (("peak_torque", 6), ("mpc_ms", 3), ("est_ms", 3)):
+        assert len(rec[f]) == n and all(v is None or _number(v) for v in rec[f]), f
     assert len(rec["status_counts"]) == 4 and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
                                                   for c in rec["status_counts"])
     assert rec["model"] in C.MODEL_KINDS and isinstance(rec["fingerprint"], str)
@@ -210,17 +220,63 @@ def test_checkpoint_roundtrip_and_mismatch(tmp_path):
 
 # ---------------------------------------------------------------- tuned weights (once jaxsf.tuning exists)
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(blob=st.one_of(st.binary(max_size=100), JSON.map(lambda v: json.dumps(v).encode())))
-def test_load_weights_garbage_gives_value_error(tmp_path_factory, blob):
-    tuning = pytest.importorskip("jaxsf.tuning")
+# Every message of jaxsf.tuning.load_weights starts "tuned weights:" and then
+# says what was expected: valid JSON, a JSON object, the format tag, or a
+# named field and its allowed values.
+WEIGHTS_MESSAGE = (r"^tuned weights: (.*: not valid JSON \(|expected a JSON object, got |expected format "
+                   r"'jaxsf\.tuned_weights' version 1, got |'(model|horizon|weights|weights\[\d\]|lam|estimator_mu"
+                   r"|x_ref|v_ref)' must be )")
+
+
+def _write(tmp_path_factory, blob):
     path = os.path.join(str(tmp_path_factory.mktemp("h9_w")), "weights.json")
     with open(path, "wb") as f:
         f.write(blob)
-    try:
+    return path
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(blob=st.one_of(st.text(max_size=100).map(str.encode), JSON.map(lambda v: json.dumps(v).encode())))
+def test_load_weights_garbage_gives_value_error(tmp_path_factory, blob):
+    """Text that is not a weights file (no random text or JSON value carries
+    the format tag): a ValueError that says what was expected."""
+    from jaxsf import tuning
+
+    with pytest.raises(ValueError, match=WEIGHTS_MESSAGE):
+        tuning.load_weights(_write(tmp_path_factory, blob))
+
+
+GOOD_WEIGHTS = {"format": "jaxsf.tuned_weights", "version": 1, "model": "rbfn", "horizon": 20,
+                "weights": [25.0, 5.0, 5.0, 25.0, 1.0], "lam": 1e-9, "estimator_mu": 0.1, "x_ref": 0.7, "v_ref": 0.25}
+
+
+WEIGHTS_CASES = [
+    ("model", "cubic", "'model' must be one of ('quadratic', 'rbfn', 'ground_truth'), got 'cubic'"),
+    ("horizon", 0, "'horizon' must be an integer >= 1, got 0"),
+    ("horizon", 2.0, "'horizon' must be an integer >= 1, got 2.0"),
+    ("weights", [1.0] * 4, "'weights' must be a list of 5 numbers, got [1.0, 1.0, 1.0, 1.0]"),
+    ("weights", [1.0, 1.0, -2.0, 1.0, 1.0], "'weights[2]' must be a finite number >= 0, got -2.0"),
+    ("weights", [1.0, 1.0, 1.0, 1.0, 2e12], "weights[4] must be in [0, 1000000000000.0], got 2000000000000.0"),
+    ("lam", -1e-9, "'lam' must be a finite number >= 0, got -1e-09"),
+    ("lam", 2e6, "lam must be in [0, 1000000.0], got 2000000.0"),
+    ("estimator_mu", 0.0, "'estimator_mu' must be a finite number > 0, got 0.0"),
+    ("x_ref", "0.7", "'x_ref' must be a finite number, got '0.7'"),
+    ("version", 2, "expected format 'jaxsf.tuned_weights' version 1, got 'jaxsf.tuned_weights' version 2"),
+]
+
+
+@pytest.mark.parametrize("field,value,message", WEIGHTS_CASES, ids=[f"{f}-{i}" for i, (f, _, _) in enumerate(WEIGHTS_CASES)])
+def test_load_weights_names_the_bad_field_and_its_range(tmp_path, field, value, message):
+    from jaxsf import tuning
+
+    path = str(tmp_path / "weights.json")
+    with open(path, "w") as f:
+        json.dump(GOOD_WEIGHTS, f)
+    assert tuning.load_weights(path).task.weights == tuple(GOOD_WEIGHTS["weights"])  # the base record loads
+    with open(path, "w") as f:
+        json.dump({**GOOD_WEIGHTS, field: value}, f)
+    with pytest.raises(ValueError, match="^" + re.escape("tuned weights: " + message) + "$"):
         tuning.load_weights(path)
-    except ValueError:
-        pass
 
 
 # ---------------------------------------------------------------- SIGKILL and resume

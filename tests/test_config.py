@@ -1,6 +1,7 @@
 """Configuration: SPEC defaults and validation (issue 2)."""
 import dataclasses
 import math
+import re
 
 import pytest
 from hypothesis import given, settings
@@ -92,6 +93,48 @@ def test_bad_values_raise_naming_field(cls, kwargs, field):
         cls(**kwargs)
 
 
+# Out-of-range values and the message each validator prints: the field, its
+# allowed range or set, and the value given (jaxsf.config's _positive,
+# _int_in and the checks written out in the classes).
+RANGE_CASES = [
+    (RobotConfig, dict(qd_max=0.0), "qd_max must be in (0, inf], got 0.0"),
+    (RobotConfig, dict(masses=(7.1, 12.7, 4.27, 2.0, 2.0, -0.365)), "masses[5] must be in (0, inf], got -0.365"),
+    (RobotConfig, dict(torque_limits=(330.0, 0.0, 150.0, 56.0, 56.0, 56.0)),
+     "torque_limits[1] must be in (0, inf], got 0.0"),
+    (RobotConfig, dict(q_min=7.0), f"q_min must be < q_max, got [7.0, {2 * math.pi}]"),
+    (ToolConfig, dict(laser_range=10.5), "laser_range must be in (0, 10.0], got 10.5"),
+    (ToolConfig, dict(noise_sigma=-1e-3), "noise_sigma must be in [0, 1.0], got -0.001"),
+    (SurfaceConfig, dict(h=0.0), "h must be in (0, 10.0], got 0.0"),
+    (SurfaceConfig, dict(nx=1001), "nx must be an integer in [1, 1000], got 1001"),
+    (SurfaceConfig, dict(ny=2.0), "ny must be an integer in [1, 1000], got 2.0"),
+    (SurfaceConfig, dict(amplitude=1.5), "amplitude must be in [0, 1.0], got 1.5"),
+    (TaskConfig, dict(weights=(25.0, 5.0, 5.0, 25.0, -1.0)), "weights[4] must be in [0, 1000000000000.0], got -1.0"),
+    (TaskConfig, dict(lam=2e6), "lam must be in [0, 1000000.0], got 2000000.0"),
+    (MPCConfig, dict(horizon=0), "horizon must be an integer in [1, 10000], got 0"),
+    (MPCConfig, dict(tol=0.0), "tol must be in (0, 1.0], got 0.0"),
+    (MPCConfig, dict(max_ls=61), "max_ls must be an integer in [1, 60], got 61"),
+    (MPCConfig, dict(max_ls=4, ls_batch=5), "ls_batch must be an integer in [1, 4], got 5"),
+    (MPCConfig, dict(num_warps=3), "num_warps must be one of (1, 2, 4, 8), got 3"),
+    (MPCConfig, dict(mu_cold=1e4), "mu_cold must be in (0, 1000.0], got 10000.0"),
+    (MPCConfig, dict(kkt_solver="lu"), "kkt_solver must be one of ('riccati', 'condensed', 'fused'), got 'lu'"),
+    (EstimatorConfig, dict(buffer_len=0), "buffer_len must be an integer in [1, 100000], got 0"),
+    (EstimatorConfig, dict(eps_init=60.0), "eps_init must be in [eps_min, eps_max] = [1.0, 50.0], got 60.0"),
+    (EstimatorConfig, dict(gate_floor=-0.1), "gate_floor must be in [0, 10.0], got -0.1"),
+    (SimConfig, dict(duration=4000.0), "duration must be in (0, 3600.0], got 4000.0"),
+    (SimConfig, dict(follow_start=6.0), "follow_start must be in [0, duration=6.0) s, got 6.0"),
+    (SweepConfig, dict(replicas=1001), "replicas must be an integer in [0, 1000], got 1001"),
+    (SweepConfig, dict(horizons=(1, 0)), "horizons[1] must be an integer in [1, 10000], got 0"),
+    (SweepConfig, dict(seeds=(0, -1)), f"seeds[1] must be an integer in [0, {2**63 - 1}], got -1"),
+]
+
+
+@pytest.mark.parametrize("cls,kwargs,message", RANGE_CASES,
+                         ids=[f"{c.__name__}-{'-'.join(kw)}" for c, kw, _ in RANGE_CASES])
+def test_out_of_range_message_names_field_and_range(cls, kwargs, message):
+    with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        cls(**kwargs)
+
+
 def test_experiment_checks_types_and_dt():
     with pytest.raises(ValueError, match="robot"):
         ExperimentConfig(robot="ur10")
@@ -125,7 +168,11 @@ def test_garbage_raises_valueerror_or_constructs(data):
     kwargs = {n: data.draw(_GARBAGE) for n in chosen}
     try:
         obj = cls(**kwargs)
-    except ValueError:
+    except ValueError as exc:
+        # The message names a field that was set (a cross-field check names
+        # both fields, e.g. "q_min must be < q_max", "eps_init must be in
+        # [eps_min, eps_max]", "duration must be a positive multiple of dt").
+        assert re.search(r"\b(" + "|".join(chosen) + r")\b", str(exc)), (kwargs, str(exc))
         return
     # Constructed: it must be hashable (static jit argument) and equal to a copy.
     assert hash(obj) == hash(dataclasses.replace(obj))
