@@ -14,7 +14,7 @@ import pytest
 
 import jaxsf  # noqa: F401  (x64)
 from jaxsf import kinematics as K
-from jaxsf import mjx_plant, mjx_sensor, plants, sensor, tasks
+from jaxsf import mjx_plant, mjx_scene, mjx_sensor, plants, sensor, tasks
 from jaxsf import simulation as sim
 from jaxsf import surfaces as S
 from jaxsf.config import ExperimentConfig, RobotConfig, TaskConfig
@@ -139,6 +139,173 @@ def test_dynamic_plant_default_gains_and_torque_limits(x0):
     assert np.max(ps.tau_peak[..., 1]) == pytest.approx(20.0, abs=1e-12)
     assert np.all(ps.n_clipped == N_SUB)
     assert np.max(np.abs(xs[:, :, 1] - ps.q_ref[:, :, 1])) > 1e-2
+
+
+# --- the plant's rigid-body model against independent computations ----------
+#
+# The tests above compare the plants with MJX's own M(q) and bias forces, so
+# qdd = u would hold for any inertia.  Here the model itself is checked.
+
+SPEC_MASSES = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)  # kg, SPEC "Robot"
+SPEC_DH = dict(d=(0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922), a=(0.0, -0.612, -0.5723, 0.0, 0.0, 0.0),
+               alpha=(np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0))  # SPEC "Robot", standard DH
+GRAVITY = 9.81  # m/s^2 along -z of the world (the base frame)
+
+
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _newton_euler(q, qd, qdd):
+    """Joint torques (6,) of the SPEC DH chain by the recursive Newton-Euler
+    algorithm (world-frame vectors, gravity as a base acceleration of +g z).
+    Link i is the inertial model jaxsf.mjx_scene documents: a solid cylinder
+    of the SPEC mass, radius LINK_RADIUS, on the segment from joint i's axis
+    point to joint i+1's, (a_i, 0, d_i) in the frame rotated by q_i about
+    the previous frame's z (standard DH: Rz(q) Tz(d) Tx(a) Rx(alpha))."""
+    r = mjx_scene.LINK_RADIUS
+    R, p = np.eye(3), np.zeros(3)  # frame i-1
+    w, wd, a = np.zeros(3), np.zeros(3), np.array([0.0, 0.0, GRAVITY])  # of frame i-1's origin
+    links = []
+    for i in range(6):
+        z = R[:, 2]  # joint i's axis
+        Ri = R @ _rot_z(q[i])  # rotated by the joint, before Tz(d) Tx(a) Rx(alpha)
+        seg = Ri @ np.array([SPEC_DH["a"][i], 0.0, SPEC_DH["d"][i]])  # to the next joint's origin
+        w_new = w + z * qd[i]
+        wd = wd + z * qdd[i] + np.cross(w, z * qd[i])
+        w = w_new  # the origin is on the joint axis: a carries over from frame i-1
+        m, L = SPEC_MASSES[i], np.linalg.norm(seg)
+        u = seg / L
+        I = m * (3 * r * r + L * L) / 12.0 * (np.eye(3) - np.outer(u, u)) + m * r * r / 2.0 * np.outer(u, u)
+        rc = seg / 2.0  # centre of mass from the link's origin
+        ac = a + np.cross(wd, rc) + np.cross(w, np.cross(w, rc))
+        links.append((z, rc, seg, m * ac, I @ wd + np.cross(w, I @ w)))
+        a = a + np.cross(wd, seg) + np.cross(w, np.cross(w, seg))
+        R, p = Ri @ _rot_x(SPEC_DH["alpha"][i]), p + seg
+    tau, f, n = np.zeros(6), np.zeros(3), np.zeros(3)  # force and moment from link i+1 onto link i
+    for i in reversed(range(6)):
+        z, rc, seg, F, N = links[i]
+        n = N + n + np.cross(rc, F) + np.cross(seg, f)  # about link i's origin
+        f = F + f
+        tau[i] = z @ n
+    return tau
+
+
+def _ne_mass_and_bias(q, qd):
+    """M(q) (6, 6) column by column (unit accelerations, no velocity, no
+    gravity's share: differences of two passes) and c(q, qd) (6,)."""
+    c = _newton_euler(q, qd, np.zeros(6))
+    g = _newton_euler(q, np.zeros(6), np.zeros(6))
+    M = np.stack([_newton_euler(q, np.zeros(6), e) - g for e in np.eye(6)], axis=1)
+    return M, c
+
+
+def _c_mujoco(m, q, qd, qdd):
+    """M, bias forces and inverse-dynamics torque of C MuJoCo on MjModel m."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, qd
+    mujoco.mj_forward(m, d)
+    M = np.zeros((6, 6))
+    mujoco.mj_fullM(m, d, M)
+    bias = d.qfrc_bias.copy()
+    d.qacc[:] = qdd
+    mujoco.mj_inverse(m, d)
+    return M, bias, d.qfrc_inverse.copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _mjx_dynamics():
+    """jitted (q, qd, qdd) -> (M, qfrc_bias, qfrc_passive, mjx_plant.inverse_dynamics) of the MJX plant model."""
+    from mujoco import mjx
+
+    robot = RobotConfig()
+    _, mx = mjx_plant.plant_model(robot, H)
+
+    def f(q, qd, qdd):
+        d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, mjx.make_data(mx).replace(qpos=q, qvel=qd)))
+        return mjx.full_m(mx, d), d.qfrc_bias, d.qfrc_passive, mjx_plant.inverse_dynamics(robot, q, qd, qdd)
+
+    return jax.jit(jax.vmap(f))
+
+
+def _dynamics_states(x0):
+    """The start pose at rest and in motion, and random poses over +-pi with
+    |qd| up to the 1 rad/s limit and |qdd| up to 1 rad/s^2."""
+    rng = np.random.default_rng(11)
+    q = np.concatenate([x0[None, :6], x0[None, :6], rng.uniform(-np.pi, np.pi, (6, 6))])
+    qd = np.concatenate([np.zeros((1, 6)), rng.uniform(-1, 1, (7, 6))])
+    qdd = rng.uniform(-1, 1, (8, 6))
+    return q, qd, qdd
+
+
+# Tolerances [N m or kg m^2], absolute; |M| <= 11 kg m^2, |c|, |tau| <= 1.2e2
+# N m on these states.  MJX and C MuJoCo run the same algorithms in float64
+# on the same MjModel: round-off, measured <= 2.2e-14; bound 1e-12.  The
+# Newton-Euler above against MJX: the same physics by other arithmetic (each
+# cylinder's axis is along a body axis, so MuJoCo's principal-axis inertia
+# is the cylinder's exactly); measured <= 4.3e-14; bound 1e-11.  A wrong
+# mass, length or inertia moves entries by >= 1e-4 (the smallest inertia,
+# wrist 3 about its axis, is 3.7e-4 kg m^2), far outside either bound.
+TOL_MJX_C, TOL_NE = 1e-12, 1e-11
+
+
+def test_mjx_mass_matrix_and_bias_agree_with_c_mujoco(x0):
+    """M(q), qfrc_bias = c(q, qd) (Coriolis, centrifugal, gravity) and
+    mjx_plant.inverse_dynamics of the MJX plant model equal C MuJoCo's
+    mj_fullM, qfrc_bias and mj_inverse on the MjModel it was put from; no
+    passive forces; mjx_plant.mass_matrix is the same M."""
+    m, _ = mjx_plant.plant_model(RobotConfig(), H)
+    q, qd, qdd = _dynamics_states(x0)
+    M, bias, passive, tau = (np.asarray(v) for v in _mjx_dynamics()(q, qd, qdd))
+    assert np.all(passive == 0)
+    for k in range(len(q)):
+        Mc, bc, tc = _c_mujoco(m, q[k], qd[k], qdd[k])
+        np.testing.assert_allclose(M[k], Mc, rtol=0, atol=TOL_MJX_C)
+        np.testing.assert_allclose(bias[k], bc, rtol=0, atol=TOL_MJX_C)
+        np.testing.assert_allclose(tau[k], tc, rtol=0, atol=TOL_MJX_C)
+        np.testing.assert_allclose(mjx_plant.mass_matrix(RobotConfig(), q[k]), Mc, rtol=0, atol=0)
+
+
+def test_mjx_dynamics_agree_with_newton_euler_on_spec_masses(x0):
+    """The MJX plant model's M(q), c(q, qd) and inverse dynamics equal the
+    recursive Newton-Euler of the SPEC DH table and link masses (the
+    cylinder inertias of jaxsf.mjx_scene), to TOL_NE; the shoulder's gravity
+    torque at the start pose is tens of N m, so the check is not vacuous."""
+    q, qd, qdd = _dynamics_states(x0)
+    M, bias, _, tau = (np.asarray(v) for v in _mjx_dynamics()(q, qd, qdd))
+    for k in range(len(q)):
+        Mn, cn = _ne_mass_and_bias(q[k], qd[k])
+        np.testing.assert_allclose(M[k], Mn, rtol=0, atol=TOL_NE)
+        np.testing.assert_allclose(bias[k], cn, rtol=0, atol=TOL_NE)
+        np.testing.assert_allclose(tau[k], _newton_euler(q[k], qd[k], qdd[k]), rtol=0, atol=TOL_NE)
+    assert abs(bias[0, 1]) > 50.0 and np.max(np.abs(M[0] - np.diag(np.diag(M[0])))) > 0.1
+
+
+@pytest.mark.parametrize("mode", ["ideal", "dynamic"])
+def test_plant_applies_newton_euler_torque_on_its_reference(x0, mode):
+    """One substep (n_sub = 1) from a state on the controller's reference,
+    torque limits off: the two registered plants' torque laws (the ideal
+    M u + c, the dynamic plant's default "reference" feedforward ID(q, qd, u),
+    whose PD terms vanish here) command tau = M(q) u + c(q, qd) of the
+    Newton-Euler model, seen as the logged peak |tau| of the step.  The
+    "measured" law uses the ideal law's M u + c, so it is left out (a
+    compile each, ~15 s)."""
+    advance, init, peak = mjx_plant.make_plant(mode, RobotConfig(), n_sub=1)
+    params = mjx_plant.default_params(torque_limits=np.inf)
+    q, qd, u = _dynamics_states(x0)
+    x = np.concatenate([q, qd], axis=1)
+    step = jax.jit(jax.vmap(lambda x, u: peak(advance(params, init(params, x), x, u, H)[1])))
+    got = np.asarray(step(jnp.asarray(x), jnp.asarray(u)))
+    want = np.abs(np.stack([_newton_euler(q[k], qd[k], u[k]) for k in range(len(q))]))
+    np.testing.assert_allclose(got, want, rtol=0, atol=TOL_NE)
 
 
 # --- mjx.ray laser -----------------------------------------------------------
