@@ -246,6 +246,16 @@ def test_load_weights_garbage_gives_value_error(tmp_path_factory, blob):
         tuning.load_weights(_write(tmp_path_factory, blob))
 
 
+@pytest.mark.parametrize("blob", [b"\xff\xfe", b'{"model": "rbfn\xe9"}', b"\x80" * 10])
+def test_load_weights_non_utf8_file_gives_a_named_value_error(tmp_path_factory, blob):
+    """A file that is not UTF-8 text is not valid JSON either: the same
+    "tuned weights: PATH: not valid JSON" message, not the bare codec error."""
+    from jaxsf import tuning
+
+    with pytest.raises(ValueError, match=WEIGHTS_MESSAGE):
+        tuning.load_weights(_write(tmp_path_factory, blob))
+
+
 GOOD_WEIGHTS = {"format": "jaxsf.tuned_weights", "version": 1, "model": "rbfn", "horizon": 20,
                 "weights": [25.0, 5.0, 5.0, 25.0, 1.0], "lam": 1e-9, "estimator_mu": 0.1, "x_ref": 0.7, "v_ref": 0.25}
 
