@@ -287,10 +287,10 @@ def load_weights(path) -> TunedWeights:
     model, a non-integer horizon, not exactly 5 weights, or a weight, lambda
     or mu that is negative, non-finite or not a number (mu must be > 0 or
     null).  OSError for a missing file passes through."""
-    with open(path) as f:
-        text = f.read()
+    with open(path, "rb") as f:
+        data = f.read()
     try:
-        rec = json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+        rec = json.loads(data.decode("utf-8"), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
     except ValueError as e:  # JSONDecodeError is a ValueError; NaN/Infinity literals too
         raise ValueError(f"tuned weights: {path}: not valid JSON ({e})") from e
     return parse_weights(rec)
