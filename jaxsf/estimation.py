@@ -46,6 +46,23 @@ RBFN: projected Levenberg-Marquardt (see :func:`rbfn_fit`) with box bounds
 
 The warm start is projected onto the current bounds before the iterations,
 since the buffer box moves with the robot.
+
+Round-off sensitivity and ``cfg.lm_scale_floor``: the LM damping is
+lam * diag(J^T J) floored at ``lm_scale_floor * max diag(J^T J)``.  With the
+default floor (1e-12) a Gaussian whose weight a_i is small has nearly zero
+eps_i and c_i columns and so nearly zero damping in them: the scaled step
+moves its shape by O(1) on a gradient of round-off size.  The 10 trials never
+converge on this rank-deficient problem (cond(J^T J) > 1e20, hundreds of
+trials to the tolerance), each step starts from the last one, and the closed
+loop feeds the estimate back into the data, so a 1e-9 rad change of the
+start pose changes the run's J_follow by up to a factor of several.  A floor
+of 1e-3 damps the weak directions by at least 1e-3 of the strongest one, so
+1e-12 m of noise moves a single 10-trial fit by ~1e-11 instead of ~1e-8, and
+replicas of a closed-loop run agree to a few % instead of tens of % (SPEC
+"Sensitivity of a run to round-off"; numbers at the config field).  It
+mitigates, it does not remove: the warm-started chain still amplifies, by
+about 10x less.  The floor changes the path of the iterations, not the
+minimiser of eq. 6.
 """
 from __future__ import annotations
 
@@ -271,12 +288,13 @@ def _lm_setup(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, mu=None)
     return st._replace(done=_converged(st, lo, hi)), evaluate, lo, hi
 
 
-def _scale(H):
+def _scale(H, floor: float = 1e-12):
     # Marquardt scaling diag(J^T J) makes the damping invariant to the units
     # of a [m], eps [1/m] and c [m]; the floor covers columns that vanish
-    # (a_i = 0 makes the eps_i and c_i columns zero).
+    # (a_i = 0 makes the eps_i and c_i columns zero).  See
+    # EstimatorConfig.lm_scale_floor for why a larger floor is an option.
     d = jnp.diagonal(H)
-    return jnp.maximum(d, 1e-12 * jnp.max(d) + 1e-300)
+    return jnp.maximum(d, floor * jnp.max(d) + 1e-300)
 
 
 def _converged(st: _LM, lo, hi):
@@ -287,7 +305,7 @@ def _converged(st: _LM, lo, hi):
     return small | (st.lam > LM_LAMBDA_MAX)
 
 
-def _lm_iteration(st: _LM, evaluate, lo, hi) -> _LM:
+def _lm_iteration(st: _LM, evaluate, lo, hi, floor: float = 1e-12) -> _LM:
     """One projected LM trial.  Variables at a bound whose gradient points
     outward are held (the projected-Newton active set); the damped Gauss-Newton
     system on the free ones, (H_ff + lam D_ff) delta = -g_f, is solved by
@@ -296,11 +314,12 @@ def _lm_iteration(st: _LM, evaluate, lo, hi) -> _LM:
     cost is monotone non-increasing; lam follows Nielsen's rule.  Since the
     box is separable and D diagonal, lam -> inf gives a scaled projected
     gradient step, a descent direction away from a KKT point, so a rejected
-    trial is always followed by a better chance."""
+    trial is always followed by a better chance.  ``floor``: the damping
+    scale's floor (:func:`_scale`, ``EstimatorConfig.lm_scale_floor``)."""
     at_lo = (st.theta <= lo) & (st.grad > 0.0)
     at_hi = (st.theta >= hi) & (st.grad < 0.0)
     free = ~(at_lo | at_hi)
-    D = _scale(st.hess)
+    D = _scale(st.hess, floor)
     M = jnp.where(free[:, None] & free[None, :], st.hess, 0.0) + jnp.diag(jnp.where(free, st.lam * D, 1.0))
     delta = cho_solve((jnp.linalg.cholesky(M), True), jnp.where(free, -st.grad, 0.0))
     theta_t = jnp.clip(st.theta + delta, lo, hi)
@@ -335,14 +354,14 @@ def rbfn_fit(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, max_iter:
     st, evaluate, lo, hi = _lm_setup(params, buffer, cfg, mu)
     if fixed_iter:
         def frozen(_, s):
-            new = _lm_iteration(s, evaluate, lo, hi)
+            new = _lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor)
             return jax.tree.map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
         st = jax.lax.fori_loop(0, max_iter, frozen, st)
     else:
         # while_loop: measured as fast as a fixed fori_loop with frozen trials and
         # faster than an unrolled one (CPU, 10 trials), and it stops on convergence.
         st = jax.lax.while_loop(lambda s: (s.k < max_iter) & ~s.done,
-                                lambda s: _lm_iteration(s, evaluate, lo, hi), st)
+                                lambda s: _lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor), st)
     status = jnp.where(st.done, STATUS_OK, STATUS_MAX_ITER).astype(jnp.int32)
     return FitResult(rbfn_unpack(st.theta, cfg.n_rbf), status, st.k, st.cost)
 
@@ -361,7 +380,7 @@ def rbfn_cost_history(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, 
     st, evaluate, lo, hi = _lm_setup(params, buffer, cfg)
 
     def body(s, _):
-        s2 = _lm_iteration(s, evaluate, lo, hi)
+        s2 = _lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor)
         return s2, s2.cost
 
     st2, costs = jax.lax.scan(body, st, None, length=n_iter)

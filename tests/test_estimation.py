@@ -355,3 +355,49 @@ def _run_mixed(p, scans):
     for sc in scans[1:]:
         s = E.estimator_step("mixed", s, sc, EC)
     return s
+
+
+# ---------------------------------------------------------------- round-off (EstimatorConfig.lm_scale_floor)
+
+
+def _weak_unit_samples(samples, n=20):
+    """Warm starts of the ``samples`` pairs with unit 0's weight scaled to
+    1e-9 of its value: its eps and centre columns of J are then ~1e-9 of the
+    others (a Gaussian that fits nothing), the case the damping floor is for."""
+    prev, bufs = samples
+    prev = jax.tree.map(lambda v: v[:n], prev)
+    bufs = jax.tree.map(lambda v: v[:n], bufs)
+    return prev._replace(a=prev.a.at[:, 0].multiply(1e-9)), bufs
+
+
+def _perturbed_fits(cfg, prev, bufs, scale=1e-12):
+    """10-trial fits (the estimator's) on each buffer and on it plus N(0,
+    scale) m noise on every coordinate; returns the two theta (b, 4n)."""
+    noise = np.random.default_rng(1).normal(0.0, scale, bufs.points.shape)
+    fit = jax.jit(jax.vmap(lambda p, b: E.rbfn_pack(E.rbfn_fit(p, b, cfg).params)))
+    return np.asarray(fit(prev, bufs)), np.asarray(fit(prev, bufs._replace(points=bufs.points + noise)))
+
+
+def test_lm_scale_floor_keeps_a_weak_unit_insensitive_to_round_off(samples):
+    """lm_scale_floor = 1e-3 (EstimatorConfig): an LM fit whose warm start
+    holds a Gaussian of negligible weight moves that Gaussian's eps and centre
+    only as far as the data make it, so 1e-12 m of noise on the buffer changes
+    the 10-trial estimate's eps (relative) and c [m] by less than 1e-9.
+    Measured on these 20 samples: 3.9e-12 and 7.0e-11 with the floor 1e-3;
+    4.4e-8 and 1.7e-8 with the pure Marquardt scaling (the default floor
+    1e-12), where the weak unit's shape takes O(1) scaled steps on a gradient
+    of round-off size."""
+    cfg = dataclasses.replace(EC, lm_scale_floor=1e-3)
+    prev, bufs = _weak_unit_samples(samples)
+    t0, t1 = _perturbed_fits(cfg, prev, bufs)
+    eps_rel = np.abs(t1[:, N:2 * N] - t0[:, N:2 * N]) / t0[:, N:2 * N]
+    dc = np.abs(t1[:, 2 * N:] - t0[:, 2 * N:])
+    assert eps_rel.max() < 1e-9 and dc.max() < 1e-9, (eps_rel.max(), dc.max())
+    assert _bounds_hold(E.rbfn_unpack(jnp.asarray(t0[0]), N), _take(bufs, 0), cfg)
+
+
+def test_lm_scale_floor_validated():
+    for bad in (0.0, -1e-3, 2.0, float("nan")):
+        with pytest.raises(ValueError):
+            dataclasses.replace(EC, lm_scale_floor=bad)
+    assert EC.lm_scale_floor == 1e-12  # the paper's method (pure Marquardt scaling) stays the default
