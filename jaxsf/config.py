@@ -177,9 +177,7 @@ class TaskConfig:
         _finite("v_ref", self.v_ref)
 
 
-KKT_SOLVERS = ("riccati", "condensed", "fused")
-RICCATI_LAYOUTS = ("dense", "blocked")  # jaxsf.riccati_kernel
-DEFAULT_RICCATI_LAYOUT = "blocked"  # MPCConfig.riccati_layout (why: see there); the kernel and CLIs use it too
+KKT_SOLVERS = ("riccati", "fused")
 
 
 @dataclass(frozen=True)
@@ -187,7 +185,8 @@ class MPCConfig:
     """OCP (eq. 19) and solver settings.
 
     ``tol`` is the KKT tolerance on the objective multiplied by ``obj_scale``
-    (SPEC "Convergence").  ``max_iter`` bounds the interior-point iterations.
+    (docs/scenario.md, "Convergence").  ``max_iter`` bounds the interior-point
+    iterations.
     """
 
     horizon: int = 20
@@ -198,52 +197,29 @@ class MPCConfig:
     max_ls: int = 12  # backtracking steps per iteration
     mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
-    hessian: str = "exact"  # "exact": Newton (GN + residual curvature, GN step where not PD); "gauss_newton"
-    # Stages per loop iteration of the Riccati recursion's scans (lax.scan's
-    # ``unroll``; >= horizon unrolls fully).  Results are identical; only
-    # speed changes: a GPU pays a fixed launch/loop cost per scan iteration.
-    # Measured on one H100 (270 OCPs, N = 50): unroll 50 was slower than 1
-    # (0.166 vs 0.153 s per batch) and compiled 2.4x longer, hence default 1.
-    unroll: int = 1
-    # Linear solver of the barrier QP: "riccati" (O(N) sequential stages; the
-    # fastest on a CPU) or "condensed" (states eliminated, dense Cholesky of
-    # the 6N x 6N reduced Hessian; O(N^3) flops but no sequential loop, for
-    # GPUs) or "fused" (the Riccati recursion as one Pallas/Triton kernel
-    # per problem, jaxsf.riccati_kernel; GPUs; elsewhere it runs in Pallas'
-    # slow interpreter, for checking).  Same step up to round-off.
+    # Linear solver of the barrier QP: "riccati" (the recursion as lax.scan
+    # over the stages; CPUs) or "fused" (the same recursion as one
+    # Pallas/Triton kernel per problem, jaxsf.riccati_kernel; NVIDIA GPUs;
+    # elsewhere it runs in Pallas' interpreter, for checking).  Same step up
+    # to round-off.
     kkt_solver: str = "riccati"
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2
-    # Data layout of the "fused" kernel (jaxsf.riccati_kernel.LAYOUTS):
-    # "blocked" (8 x 8 position/velocity blocks, the dynamics applied as
-    # block sums, about a fifth of the flops per stage) or "dense" (16 x 16
-    # products with A and B).  One H100, session 18, the sweep's program
-    # (sims.profile_gpu loop --models mixed --ls-batch 4): 36.42 against
-    # 41.22 ms per control step, hence the default; the warm 270-run sweep,
-    # both with XLA's device-memory preallocation: 27.3 / 27.7 against
-    # 30.5 s computed (docs/results/h100_session18/call4, call5).
-    # Speed and round-off only.
-    riccati_layout: str = DEFAULT_RICCATI_LAYOUT
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
-    # sequential backtracking, the least work (a CPU's choice: 4 and 12 were
-    # 9 % and 32 % slower per step on the 2-core CPU); a GPU pays per kernel
-    # and per loop trip: on one H100 4 was 5 % faster per interior-point
-    # iteration than 1 and 12 27 % slower (sims.common.ls_batch: the CLI's
-    # GPU default is 4).  max_ls is one pass with no loop.
+    # sequential backtracking, the least work (a CPU's choice); a GPU pays
+    # per kernel and per loop trip, so the CLI's GPU default is 4
+    # (sims.common.ls_batch).  max_ls is one pass with no loop.
     ls_batch: int = 1
 
     def __post_init__(self):
         _int_in("horizon", self.horizon, 1, 10000)
         if not isinstance(self.kkt_solver, str) or self.kkt_solver not in KKT_SOLVERS:
             raise ValueError(f"kkt_solver must be one of {KKT_SOLVERS}, got {self.kkt_solver!r}")
-        _int_in("unroll", self.unroll, 1, 10000)
         _int_in("num_warps", self.num_warps, 1, 8)
         if self.num_warps not in (1, 2, 4, 8):  # an int by now: Triton takes powers of two
             raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
-        if not isinstance(self.riccati_layout, str) or self.riccati_layout not in RICCATI_LAYOUTS:
-            raise ValueError(f"riccati_layout must be one of {RICCATI_LAYOUTS}, got {self.riccati_layout!r}")
         _positive("dt", self.dt, upper=10.0)
         _positive("tol", self.tol, upper=1.0)
         _positive("obj_scale", self.obj_scale, upper=1e12)
@@ -252,8 +228,6 @@ class MPCConfig:
         _int_in("ls_batch", self.ls_batch, 1, self.max_ls)
         _positive("mu_init", self.mu_init, upper=1e3)
         _positive("mu_cold", self.mu_cold, upper=1e3)
-        if not isinstance(self.hessian, str) or self.hessian not in ("gauss_newton", "exact"):
-            raise ValueError(f"hessian must be 'gauss_newton' or 'exact', got {self.hessian!r}")
 
 
 @dataclass(frozen=True)

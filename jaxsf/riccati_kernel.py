@@ -3,32 +3,25 @@
 Why a kernel
 ------------
 :func:`jaxsf.solver.riccati_solve` is O(N) work but N *sequential* stages;
-on a GPU each stage of a ``lax.scan`` costs several kernel launches, and the
-dense alternative (:func:`jaxsf.solver.condensed_solve`: Cholesky of the
-6N x 6N reduced Hessian through cuSOLVER, two cuBLAS triangular solves) is
-~70 launches of O(N^3) work.  Measured on one H100 for the sweep's batch
-(270 problems, N = 50): 2.3 ms (Riccati scans) and 3.0 ms (condensed) per
-QP step, ~80 % of an interior-point iteration (docs/results/h100_session6).
+on a GPU each stage of a ``lax.scan`` costs several kernel launches.  Here
+the whole recursion of one problem (backward sweep, then forward
+substitution) is *one* Triton program: its blocks live in registers, the
+stages loop inside the kernel, and the only memory traffic is reading the
+stage data once and writing the gains and the step.  Under ``vmap`` the
+batch becomes the kernel's grid, one program per problem, so a batched QP
+step is a single launch.  Measured figures: docs/benchmarks.md.
 
-Here the whole recursion of one problem (backward sweep, then forward
-substitution) is *one* Triton program: its 12 x 12 matrices live in
-registers, the stages loop inside the kernel, and the only memory traffic
-is reading the stage data once and writing the gains and the step.  Under
-``vmap`` the batch becomes the kernel's grid, one program per problem, so a
-batched QP step is a single launch.  Measured on one H200 (jax 0.11.2,
-docs/results/h200_session9): 0.83 ms per batched step (270 problems,
-N = 50, 2 warps; 0.89 / 1.16 / 1.85 ms for 1 / 4 / 8), equal to
-``riccati_solve`` to 2.5e-16 relative; the 270-run sweep with it 74.7 s
-from an empty cache against 107-128 s with "condensed" on that card type.
-
-Layout: Triton blocks have power-of-two shapes, so the state is padded from
-12 to 16 and the input from 6 to 8 (zero dynamics, unit input weight: the
-padding's gains and steps are exactly zero).  Matrix products are written
-as broadcast-multiply-sum over a 3-D block (no ``tl.dot``: float64 MMA
-shapes are restrictive and the blocks are tiny); the 6 x 6 solve is the
-same pivot-free Gauss-Jordan elimination as :func:`jaxsf.solver.spd_solve_small`
-(pivots of the LDL^T factorisation: all positive exactly when H is positive
-definite; a non-positive pivot gives NaN, which the solver tests for).
+Layout: the state is split into its position and velocity halves, each 6
+padded to 8, and the input 6 padded to 8 (Triton blocks have power-of-two
+shapes; zero dynamics and unit input weight on the padding, so its gains
+and steps are exactly zero).  The double integrator's A = [[I, dt I],
+[0, I]] and B = [[h I], [dt I]] are applied as block sums, so the only
+matrix products left are G^T K, written as broadcast-multiply-sum over a
+3-D block (no ``tl.dot``: float64 MMA shapes are restrictive and the blocks
+are tiny); the 6 x 6 solve is the same pivot-free Gauss-Jordan elimination
+as :func:`jaxsf.solver.spd_solve_small` (pivots of the LDL^T factorisation:
+all positive exactly when H is positive definite; a non-positive pivot
+gives NaN, which the solver tests for).
 
 Off a GPU the kernel runs in Pallas' interpreter (plain JAX ops), which is
 how the CPU tests check it against :func:`jaxsf.solver.riccati_solve`; it is
@@ -43,24 +36,9 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from jaxsf import ocp
-from jaxsf.config import DEFAULT_RICCATI_LAYOUT, RICCATI_LAYOUTS
 
 NU, NX = ocp.NU, ocp.NX
-NUP, NXP = 8, 16  # padded sizes (powers of two)
-
-
-def _matrices(dt: float, dtype):
-    """A (16, 16), A^T, B (16, 8), B^T (8, 16): :func:`jaxsf.ocp.dynamics_matrices`
-    zero-padded to the kernel's block sizes."""
-    A, B = ocp.dynamics_matrices(dt)
-    Ap = jnp.zeros((NXP, NXP), dtype).at[:NX, :NX].set(A)
-    Bp = jnp.zeros((NXP, NUP), dtype).at[:NX, :NU].set(B)
-    return Ap, Ap.T, Bp, Bp.T
-
-
-def _mm(a, b):
-    """a @ b for small blocks, as a broadcast product summed over k."""
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+NUP = 8  # padded block size (a power of two)
 
 
 def _tmm(a, b):
@@ -83,7 +61,7 @@ def _gauss_jordan(H, Gs, g):
     is already reduced): returns (H^-1 G for G in Gs, H^-1 g).  H (8, 8);
     each G (8, m); g (8,).  A non-positive pivot gives NaN (H not positive
     definite).  Rows and columns are picked with iota masks and sums, as
-    Triton blocks have no dynamic indexing.  Both layouts' kernels use it."""
+    Triton blocks have no dynamic indexing."""
     ru = jax.lax.broadcasted_iota(jnp.int32, H.shape, 0)
     cu = jax.lax.broadcasted_iota(jnp.int32, H.shape, 1)
     iu = jax.lax.broadcasted_iota(jnp.int32, g.shape, 0)
@@ -103,76 +81,17 @@ def _gauss_jordan(H, Gs, g):
     return Gs, g
 
 
-def _kernel(*refs, n: int, barrier, ragged: bool):
-    # Inputs A, A^T, B, B^T, Q, q, R, r (and n_active when ragged); outputs dU, dX, K, kff.
-    A_ref, At_ref, B_ref, Bt_ref, Q_ref, q_ref, R_ref, r_ref = refs[:8]
-    dU_ref, dX_ref, K_ref, kff_ref = refs[-4:]
-    A, At, B, Bt = A_ref[...], At_ref[...], B_ref[...], Bt_ref[...]
-    ru = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 0)
-    cu = jax.lax.broadcasted_iota(jnp.int32, (NUP, NUP), 1)
-    eye_x = (jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 0)
-             == jax.lax.broadcasted_iota(jnp.int32, (NXP, NXP), 1)).astype(A.dtype)
-
-    # na: the stages the backward sweep visits.  Ragged, only the active
-    # ones: padding stages (no cost, no bounds, R = 1, r = 0) have P = 0,
-    # p = 0 and zero gains exactly, so the sweep can start at the last
-    # active stage with what the padded sweep reaches there (its P is the
-    # symmetrised Q_{na-1}), and the result is the same to the bit.
-    na = refs[8][0] if ragged else n
-
-    def back(i, carry):
-        P, p = carry
-        k = na - 1 - i
-        Rk, rk = R_ref[k], r_ref[k]
-        BtP = _mm(Bt, P)  # (8, 16)
-        H = _mm(BtP, B) + jnp.where(ru == cu, Rk[None, :], 0.0)  # B^T P B + diag(R)
-        G = _mm(BtP, A)  # B^T P A
-        g = rk + _mv(Bt, p)  # r + B^T p
-        G0 = G
-        (G,), g = _gauss_jordan(H, (G,), g)  # H^-1 [B^T P A | r + B^T p]
-        K, kff = -G, -g
-        K_ref[k] = K
-        kff_ref[k] = kff
-        # Stage cost paired with u_k is that of x_k (none for x_0).
-        km = jnp.maximum(k - 1, 0)
-        Qk = jnp.where(k > 0, Q_ref[km], 0.0)
-        qk = jnp.where(k > 0, q_ref[km], 0.0)
-        Pn = Qk + _mm(At, _mm(P, A)) + _tmm(G0, K)
-        Pn = 0.5 * (Pn + _tmm(Pn, eye_x))  # symmetrise (Pn^T = Pn^T I)
-        pn = qk + _mv(At, p) + _tmv(G0, kff)
-        return Pn, pn
-
-    P0 = Q_ref[na - 1]
-    if ragged:
-        P0 = jnp.where(na < n, 0.5 * (P0 + _tmm(P0, eye_x)), P0)
-    jax.lax.fori_loop(0, na, back, (P0, q_ref[na - 1]))
-    barrier()  # the forward pass reads gains other threads wrote
-
-    def fwd(k, dx):
-        du = _mv(K_ref[k], dx) + kff_ref[k]
-        if ragged:  # padding stages: no gains were written, the step is zero
-            du = jnp.where(k < na, du, 0.0)
-        dxn = _mv(A, dx) + _mv(B, du)
-        dU_ref[k] = du
-        dX_ref[k] = dxn
-        return dxn
-
-    jax.lax.fori_loop(0, n, fwd, jnp.zeros((NXP,), A.dtype))
-
-
 def _tr(M, eye):
-    """M^T of a square block, as M^T I summed over rows (the "dense"
-    layout's way, kept there bit for bit)."""
+    """M^T of a square block, as M^T I summed over rows."""
     return _tmm(M, eye)
 
 
-def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
-    """The recursion of :func:`_kernel` on 8 x 8 blocks (position and
+def _kernel(*refs, n: int, dt: float, barrier, ragged: bool):
+    """The Riccati recursion of one problem on 8 x 8 blocks (position and
     velocity halves of the state, each 6 padded to 8; the input 6 padded to
-    8), with A = [[I, dt I], [0, I]] and B = [[h I], [dt I]] applied as the
-    block sums of :func:`jaxsf.solver.riccati_solve` instead of 16 x 16
-    products: the only products left are G^T K (four 8 x 8 x 8) and the
-    per-stage work is about a fifth of the dense layout's.
+    8), with A and B applied as the block sums of
+    :func:`jaxsf.solver.riccati_solve`: the only products left are G^T K
+    (four 8 x 8 x 8).
 
     Q (N, 4, 8, 8) holds the blocks (qq, qv, vq, vv) of Q_k, q (N, 2, 8) the
     halves of q_k; outputs dU (N, 8), dX (N, 2, 8), K (N, 2, 8, 8) the
@@ -189,6 +108,11 @@ def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
         Sqv = 0.5 * (Pqv + _tr(Pvq, eye))
         return 0.5 * (Pqq + _tr(Pqq, eye)), Sqv, _tr(Sqv, eye), 0.5 * (Pvv + _tr(Pvv, eye))
 
+    # na: the stages the backward sweep visits.  Ragged, only the active
+    # ones: padding stages (no cost, no bounds, R = 1, r = 0) have P = 0,
+    # p = 0 and zero gains exactly, so the sweep can start at the last
+    # active stage with what the padded sweep reaches there (its P is the
+    # symmetrised Q_{na-1}), and the result is the same to the bit.
     na = refs[4][0] if ragged else n
 
     def back(i, carry):
@@ -219,7 +143,7 @@ def _kernel_blocked(*refs, n: int, dt: float, barrier, ragged: bool):
         return Pn, pn
 
     P0 = tuple(Q_ref[na - 1, b] for b in range(4))
-    if ragged:  # see _kernel: the padded sweep reaches the last active stage with P symmetrised
+    if ragged:  # the padded sweep reaches the last active stage with P symmetrised
         S0 = sym(*P0)
         P0 = tuple(jnp.where(na < n, s, p) for s, p in zip(S0, P0))
     jax.lax.fori_loop(0, na, back, (P0, (q_ref[na - 1, 0], q_ref[na - 1, 1])))
@@ -258,12 +182,8 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-LAYOUTS = RICCATI_LAYOUTS
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret", "layout"))
-def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None,
-                        layout: str = DEFAULT_RICCATI_LAYOUT):
+@functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret"))
+def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None):
     """The barrier QP of :func:`jaxsf.solver.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 
@@ -277,14 +197,8 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     backward sweep then visits only the active stages (in a batch of mixed
     horizons, a program's work is its own horizon's, not the longest); the
     answer is the padded sweep's to the bit.
-    ``layout`` (static): "dense" (:func:`_kernel`, 16 x 16 products with A
-    and B) or "blocked" (:func:`_kernel_blocked`, 8 x 8 blocks and the
-    dynamics' structure; 12 % faster per step on one H100); the same recursion,
-    round-off apart (MPCConfig.riccati_layout).
     Returns dU (N, 6), dX (N, 12).
     """
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     N = R.shape[0]
     if interpret is None:
         interpret = not _on_gpu()
@@ -299,21 +213,9 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
         params = {"compiler_params": pltriton.CompilerParams(num_warps=num_warps, num_stages=1)}
     ragged = n_active is not None
     extra = (jnp.clip(jnp.asarray(n_active, jnp.int32), 1, N).reshape(1),) if ragged else ()
-    if layout == "blocked":
-        out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, 2, NUP), f64),
-                     jax.ShapeDtypeStruct((N, 2, NUP, NUP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
-        dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel_blocked, n=N, dt=dt, barrier=barrier, ragged=ragged),
-                                      out_shape=out_shape, interpret=interpret, name="jaxsf_riccati",
-                                      **params)(*_blocks(Q, q, R, r), *extra)
-        return dU[:, :NU], dX[:, :, :NU].reshape(N, NX)
-    Qp = jnp.zeros((N, NXP, NXP), f64).at[:, :NX, :NX].set(Q)
-    qp = jnp.zeros((N, NXP), f64).at[:, :NX].set(q)
-    Rp = jnp.ones((N, NUP), f64).at[:, :NU].set(R)
-    rp = jnp.zeros((N, NUP), f64).at[:, :NU].set(r)
-    mats = _matrices(dt, f64)
-    out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, NXP), f64),
-                 jax.ShapeDtypeStruct((N, NUP, NXP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
-    dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel, n=N, barrier=barrier, ragged=ragged),
+    out_shape = (jax.ShapeDtypeStruct((N, NUP), f64), jax.ShapeDtypeStruct((N, 2, NUP), f64),
+                 jax.ShapeDtypeStruct((N, 2, NUP, NUP), f64), jax.ShapeDtypeStruct((N, NUP), f64))
+    dU, dX, _, _ = pl.pallas_call(functools.partial(_kernel, n=N, dt=dt, barrier=barrier, ragged=ragged),
                                   out_shape=out_shape, interpret=interpret, name="jaxsf_riccati",
-                                  **params)(*mats, Qp, qp, Rp, rp, *extra)
-    return dU[:, :NU], dX[:, :NX]
+                                  **params)(*_blocks(Q, q, R, r), *extra)
+    return dU[:, :NU], dX[:, :, :NU].reshape(N, NX)

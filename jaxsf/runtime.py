@@ -20,9 +20,9 @@ so for the test session):
     and the elemental emitter compiles the sweep's programs in about 60 %
     of the time.  Measured figures: docs/benchmarks.md.
   - ``cpu_devices``: that many XLA CPU devices (``--xla_force_host_platform_device_count``).
-  - ``single_thread``: one XLA CPU thread (``--xla_cpu_multi_thread_eigen=false
-    intra_op_parallelism_threads=1``), as single-instance benchmarks against
-    single-threaded solvers need.
+  - ``single_thread``: XLA:CPU's Eigen thread pool off
+    (``--xla_cpu_multi_thread_eigen=false``), as single-instance benchmarks
+    against single-threaded solvers need.
   - ``gpu``: XLA:GPU runs while loops and conditionals inside command
     buffers (a loop trip no longer returns to the host for its condition).
 
@@ -67,11 +67,21 @@ def add_xla_flags(flags: Iterable) -> None:
     os.environ["XLA_FLAGS"] = cur
 
 
+def backend_started() -> bool:
+    """Whether JAX has started a backend, after which XLA_FLAGS have no effect."""
+    import jax._src.xla_bridge as xb  # no public equivalent
+
+    return xb.backends_are_initialized()
+
+
 def setup(*, cpu_devices: Optional[int] = None, single_thread: bool = False, gpu: bool = True,
-          compile_cache: Optional[str] = None, cpus: Optional[Iterable[int]] = None) -> None:
-    """Apply the process-wide settings of the module docstring."""
+          compile_cache: Optional[str] = None, cpus: Optional[Iterable[int]] = None) -> bool:
+    """Apply the process-wide settings of the module docstring.  Returns
+    whether the XLA flags can still take effect (False: a backend had
+    already started, and only the other settings were applied)."""
     if cpus is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(int(c) for c in cpus))
+    effective = not backend_started()
     flags = list(CPU_FLAGS) if _jaxlib_version() in CPU_FLAGS_JAXLIB else []
     if cpu_devices is not None:
         if not isinstance(cpu_devices, int) or cpu_devices < 1:
@@ -82,16 +92,15 @@ def setup(*, cpu_devices: Optional[int] = None, single_thread: bool = False, gpu
     if gpu:
         flags += list(GPU_FLAGS)
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-    add_xla_flags(flags)
-    if single_thread and not os.environ.get("JAXSF_KEEP_XLA_FLAGS") and "intra_op_parallelism_threads" not in \
-            os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] += " intra_op_parallelism_threads=1"
+    if effective:
+        add_xla_flags(flags)
     import jax
 
     jax.config.update("jax_enable_x64", True)
     if compile_cache:
         jax.config.update("jax_compilation_cache_dir", compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return effective
 
 
 def require_x64() -> None:
@@ -101,3 +110,20 @@ def require_x64() -> None:
     if not jax.config.read("jax_enable_x64"):
         raise ValueError("jaxsf computes in float64: call jaxsf.runtime.setup() (or set JAX_ENABLE_X64=1) "
                          "before the first JAX computation")
+
+
+# Run by a pinned child before it imports anything else: threads inherit the
+# affinity of the thread that creates them, so the pin must come before
+# numpy or JAX start theirs.  (Not a Popen preexec_fn: that runs Python in a
+# child forked from a process whose other threads may hold locks.)
+_PINNED = ("import os, runpy, sys; os.sched_setaffinity(0, {int(c) for c in sys.argv[1].split(',')}); "
+           "mod = sys.argv[2]; sys.argv = [mod] + sys.argv[3:]; runpy.run_module(mod, run_name='__main__', "
+           "alter_sys=True)")
+
+
+def pinned_command(cpus: Iterable[int], module: str, argv) -> list:
+    """The command line that runs ``python -m module *argv`` pinned to ``cpus``
+    from its first statement on."""
+    import sys
+
+    return [sys.executable, "-c", _PINNED, ",".join(str(int(c)) for c in sorted(cpus)), module, *argv]

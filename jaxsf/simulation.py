@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import clock, estimation, implicit, models, plants, sensor, solver, tasks
+from jaxsf import clock, estimation, implicit, models, plants, runtime, sensor, solver, tasks
 from jaxsf.config import ExperimentConfig
 from jaxsf.ocp import OCPStatic, make_data
 from jaxsf.surfaces import BSpline, SurfaceFrame
@@ -145,6 +145,7 @@ def _faulty_scan(static: LoopStatic, run: RunParams, x, key, k):
 def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
     """Start state (SPEC): at rest on the true surface by IK, the buffer filled
     with the first scan repeated, the first estimate, a cold MPC start."""
+    runtime.require_x64()
     cfg = static.cfg
     x0, ik_res = tasks.start_state(run.spline, run.frame, cfg)
     if run.q0_offset is not None:

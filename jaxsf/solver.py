@@ -12,8 +12,8 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   with H_GN the Gauss-Newton Hessian 2 c J^T W J of the least-squares cost
   (c = obj_scale * dt) and Sigma = z_L/s_L + z_U/s_U the primal-dual barrier
   Hessian, by a Riccati recursion over the stages (O(N) with 12 states and 6
-  inputs per stage, instead of O(N^3) dense; or, with MPCConfig.kkt_solver=
-  "condensed", by a dense Cholesky solve of the condensed QP, for GPUs);
+  inputs per stage, instead of O(N^3) dense; on a GPU as one fused kernel
+  per problem, MPCConfig.kkt_solver="fused");
 * globalisation: because the iterates are dynamically feasible, the log-
   barrier function phi_mu itself is an exact merit function; the step is cut
   by the fraction-to-boundary rule and then by Armijo backtracking on
@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsf import ocp as ocp_mod
+from jaxsf import runtime
 from jaxsf.config import MPCConfig
 from jaxsf.ocp import NU, NX, OCPData, OCPStatic
 
@@ -201,7 +202,7 @@ def spd_solve_small(H, rhs):
     return M[:, n:]
 
 
-def riccati_solve(dt: float, Q, q, R, r, unroll: int = 1):
+def riccati_solve(dt: float, Q, q, R, r):
     """Solve min sum_k 1/2 du_k^T diag(R_k) du_k + r_k^T du_k
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
     s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0,
@@ -215,10 +216,8 @@ def riccati_solve(dt: float, Q, q, R, r, unroll: int = 1):
     Riccati recursion is sequential, so these dots were most of its time.
 
     Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6) diagonal, r (N, 6) for
-    u_0..u_{N-1}.  ``unroll`` (static): stages per scan iteration (speed
-    only).  Returns dU (N, 6), dX (N, 12).
+    u_0..u_{N-1}.  Returns dU (N, 6), dX (N, 12).
     """
-    N = R.shape[0]
     h = 0.5 * dt * dt
     Qprev = jnp.concatenate([jnp.zeros((1, NX, NX)), Q[:-1]], axis=0)  # Q_{k} paired with u_k
     qprev = jnp.concatenate([jnp.zeros((1, NX)), q[:-1]], axis=0)
@@ -243,8 +242,7 @@ def riccati_solve(dt: float, Q, q, R, r, unroll: int = 1):
         p_new = qk + left_At(p) + G.T @ kff
         return (P_new, p_new), (K, kff)
 
-    _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True,
-                                 unroll=min(unroll, N))
+    _, (K, kff) = jax.lax.scan(back, (Q[-1], q[-1]), (R, r, Qprev, qprev), reverse=True)
 
     def fwd(dx, xs):
         Kk, kk = xs
@@ -252,54 +250,7 @@ def riccati_solve(dt: float, Q, q, R, r, unroll: int = 1):
         dxn = jnp.concatenate([dx[:NU] + dt * dx[NU:] + h * du, dx[NU:] + dt * du])  # A dx + B du
         return dxn, (du, dxn)
 
-    _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff), unroll=min(unroll, N))
-    return dU, dX
-
-
-def condensing_matrix(dt: float, N: int):
-    """Coefficients of the condensed double integrator: with dx_0 = 0,
-
-        dx_{k+1} = sum_{i<=k} A^{k-i} B du_i,   A^m B = [[dt^2 (m + 1/2) I], [dt I]],
-
-    so every block is a multiple of the 6 x 6 identity.  Returns C (N, N, 2)
-    float64 numpy array: C[k, i] = (dt^2 (k - i + 1/2), dt) for i <= k, else 0
-    (position and velocity rows of dx_{k+1} per unit du_i).
-    """
-    import numpy as np
-
-    k = np.arange(N)[:, None]
-    i = np.arange(N)[None, :]
-    low = i <= k
-    return np.stack([np.where(low, dt * dt * (k - i + 0.5), 0.0), np.where(low, dt, 0.0)], axis=-1)
-
-
-def condensed_solve(dt: float, Q, q, R, r):
-    """The barrier QP of :func:`riccati_solve` (same arguments, same answer),
-    solved by condensing the states out and factorising the dense reduced
-    Hessian (6N x 6N):
-
-        H = C^T blkdiag(Q) C + diag(R),  g = r + C^T q,  H dU = -g,  dX = C dU,
-
-    with C of :func:`condensing_matrix`.  O(N^3) flops against the Riccati
-    recursion's O(N) *sequential* stages: on a GPU the N-step scans are
-    bound by per-iteration launch and loop latency, while forming H is two
-    dense contractions and the Cholesky factorisation a batched library
-    call.  H is the Riccati pivots' parent matrix (they are its successive
-    Schur complements), so it is positive definite exactly when every pivot
-    is; a failed factorisation gives a non-finite step, as the Riccati
-    recursion does.  Returns dU (N, 6), dX (N, 12).
-    """
-    N = R.shape[0]
-    C = jnp.asarray(condensing_matrix(dt, N))
-    Q5 = Q.reshape(N, 2, NU, 2, NU)  # [k, s, a, t, b]: row block s, column block t of Q_{k+1}
-    CQ = jnp.einsum("kis,ksatb->kiatb", C, Q5)
-    H = jnp.einsum("kiatb,kjt->iajb", CQ, C).reshape(N * NU, N * NU)
-    H = 0.5 * (H + H.T) + jnp.diag(R.reshape(-1))
-    g = r + jnp.einsum("kis,ksa->ia", C, q.reshape(N, 2, NU))
-    L = jnp.linalg.cholesky(H)
-    y = jax.scipy.linalg.solve_triangular(L, -g.reshape(-1), lower=True)
-    dU = jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T").reshape(N, NU)
-    dX = jnp.einsum("kis,ia->ksa", C, dU).reshape(N, NX)
+    _, (dU, dX) = jax.lax.scan(fwd, jnp.zeros(NX), (K, kff))
     return dU, dX
 
 
@@ -310,14 +261,11 @@ def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r, n_active=None):
     problem (padding as :func:`solve` builds it); only the fused kernel
     uses it, to skip the padding's backward sweep (same result).
     """
-    if cfg.kkt_solver == "condensed":
-        return condensed_solve(dt, Q, q, R, r)
     if cfg.kkt_solver == "fused":
         from jaxsf.riccati_kernel import riccati_solve_fused
 
-        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active,
-                                   layout=cfg.riccati_layout)
-    return riccati_solve(dt, Q, q, R, r, unroll=cfg.unroll)
+        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
+    return riccati_solve(dt, Q, q, R, r)
 
 
 # --------------------------------------------------------------------------
@@ -478,6 +426,7 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
       (solution, status, stats): :class:`Solution`, int status code
       (CONVERGED, MAX_ITER, NONFINITE, INFEASIBLE_START), :class:`Stats`.
     """
+    runtime.require_x64()
     bnds = ocp_mod.bounds(st.robot)
     c = cfg.obj_scale * st.dt
     tol = cfg.tol
@@ -503,14 +452,12 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
 
     sol0 = Solution(U0, X0, zinit(warm.zl_u, sl_u), zinit(warm.zu_u, su_u),
                     zinit(warm.zl_x, sl_x), zinit(warm.zu_x, su_x), mu0)
-    exact = cfg.hessian == "exact"
 
     def derivatives(X):
-        # Errors, Jacobians and (Newton) the residual curvature in one pass
+        # Errors, Jacobians and the residual curvature (Newton) in one pass
         # over the kinematics, at every new iterate: the next iteration's QP
         # needs all three at the same X.
-        E, J, S = ocp_mod.stage_derivatives(st, data, X, curvature=exact)
-        return E, J, (S if exact else jnp.zeros((X.shape[0], NX, NX)))
+        return ocp_mod.stage_derivatives(st, data, X, curvature=True)
 
     E0, J0, S0 = derivatives(X0)
     kkt0, stat0, comp0 = _kkt(st.dt, data, c, sol0, E0, J0, 0.0, bnds)
@@ -536,13 +483,12 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: Solution):
             q = gx + m * (-mu / sl_x + mu / su_x)
             R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
             Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", J, m * w, J) + jax.vmap(jnp.diag)(sig_x)
-            if exact:
-                # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
-                # Riccati pivots are the Schur complements of the reduced Hessian,
-                # so a non-positive pivot (non-finite step) means it is not positive
-                # definite: then the iteration takes no step and the next one
-                # uses the Gauss-Newton Hessian (always positive definite).
-                Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
+            # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
+            # Riccati pivots are the Schur complements of the reduced Hessian,
+            # so a non-positive pivot (non-finite step) means it is not positive
+            # definite: then the iteration takes no step and the next one
+            # uses the Gauss-Newton Hessian (always positive definite).
+            Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
             dU, dX = qp_step(cfg, st.dt, Q, q, R, r, n_active=n_act)
             step_ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
             dU, dX = jnp.where(step_ok, dU, 0.0), jnp.where(step_ok, dX, 0.0)

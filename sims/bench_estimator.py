@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxsf  # noqa: F401  (float64)
 from jaxsf import estimation as E
 from jaxsf import surfaces
 from jaxsf.config import ExperimentConfig
@@ -43,6 +42,9 @@ def time_model(kind: str, scans, ec, repeats: int = 3):
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=300)

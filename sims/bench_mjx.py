@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import mjx_plant, mjx_sensor, plants, sensor, tasks
 from jaxsf import simulation as sim
 from jaxsf import surfaces as S
@@ -43,6 +42,9 @@ def timed(f, *args, reps=3, out=None):
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--steps", type=int, default=100)

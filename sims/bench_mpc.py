@@ -28,9 +28,9 @@
    first model).  ``--batch-only`` skips 1 and 2 and needs no casadi, so it
    runs on the GPU machine.
 
-XLA runs single-threaded, as FATROP is: :func:`main` sets ``XLA_FLAGS``
-(:func:`single_thread_xla`) before the first JAX computation initialises the
-backend, which is when XLA reads them; importing this module changes nothing.
+XLA runs single-threaded, as FATROP is: :func:`main` applies
+:func:`jaxsf.runtime.setup` with ``single_thread`` before the first JAX
+computation; importing this module changes nothing.
 The machine and the load average (the CPU may be shared) are printed.
 """
 from __future__ import annotations
@@ -46,41 +46,18 @@ import time
 import jax
 import numpy as np
 
-import jaxsf  # noqa: F401  (float64)
 from jaxsf import solver, surfaces
 from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig
 from jaxsf.simulation import LoopStatic, make_run
 from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack
 from sims.common import add_solver_options, apply_solver_options
 
-XLA_SINGLE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-
-
-def _backend_initialised() -> bool:
-    from jax._src import xla_bridge
-
-    return xla_bridge.backends_are_initialized()
-
-
-def single_thread_xla() -> bool:
-    """Append :data:`XLA_SINGLE` to ``XLA_FLAGS`` (once) so that XLA:CPU runs
-    single-threaded.  XLA reads the flags when JAX initialises its backend (the
-    first computation, not ``import jax``), so this works only before that:
-    where the backend is already up it changes nothing and returns False.
-    Called by the command-line entry points, never at import: the flags would
-    otherwise leak into every later subprocess of the importing process."""
-    if _backend_initialised():
-        return False
-    flags = os.environ.get("XLA_FLAGS", "")
-    if XLA_SINGLE not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + XLA_SINGLE).strip()
-    return True
-
-
 def require_single_thread_xla() -> None:
-    """:func:`single_thread_xla`, or a note on stderr that the timings that
-    follow are not single-threaded (the backend was initialised earlier)."""
-    if not single_thread_xla():
+    """Single-threaded XLA:CPU (:func:`jaxsf.runtime.setup`), or a note on
+    stderr that the timings that follow are not (a backend had started)."""
+    from jaxsf import runtime
+
+    if not runtime.setup(single_thread=True, gpu=False):
         print("note: JAX's backend was initialised before XLA_FLAGS could be set: XLA is not "
               "single-threaded", file=sys.stderr)
 

@@ -56,7 +56,6 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
 import jax
 import numpy as np
 
-import jaxsf  # noqa: F401  (float64)
 from jaxsf import simulation as sim
 from jaxsf import solver
 from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig, SweepConfig
@@ -204,13 +203,13 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
 def fingerprint(cfg: ExperimentConfig, n_steps: int) -> str:
     """Run-store fingerprint: the configuration (as the JAX sweep's), the
     solver and its settings, the number of steps.  The JAX solver's speed-only
-    settings (``MPCConfig.unroll``, ``kkt_solver``) are fixed to their
+    settings (``MPCConfig.kkt_solver``, ``num_warps``, ``ls_batch``) are fixed to their
     defaults first: FATROP runs do not depend on them."""
     import dataclasses
 
     import casadi
 
-    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=1, kkt_solver="riccati"))
+    cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, kkt_solver="riccati", num_warps=2, ls_batch=1))
     return config_fingerprint(cfg, PLANT, f"|fatrop max_iter={FATROP_MAX_ITER} casadi={casadi.__version__}"
                                           f"|n_steps={n_steps}")
 

@@ -175,6 +175,9 @@ def _parse(argv):
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     args = _parse(sys.argv[1:] if argv is None else argv)
     import jaxsf
     from jaxsf import report

@@ -22,7 +22,6 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jaxsf  # noqa: E402,F401  (float64)
 from jaxsf import estimation as E  # noqa: E402
 from jaxsf import models, surfaces  # noqa: E402
 from jaxsf.config import ExperimentConfig  # noqa: E402
@@ -36,6 +35,9 @@ def heights(kind, params, X, Y):
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=0)

@@ -127,7 +127,9 @@ def _warm() -> None:
     import matplotlib.pyplot  # noqa: F401
     from mpl_toolkits import mplot3d  # noqa: F401  (Fig. 4's 3-D axes)
 
-    from jaxsf import kinematics, report, surfaces, sweep  # noqa: F401
+    from jaxsf import kinematics, report, runtime, surfaces, sweep  # noqa: F401
+
+    runtime.setup(gpu=False)  # float64, as in the sweep's process
 
     # Registered after jax's and matplotlib's own handlers, so run before
     # them: once the pool shuts the process down (its results sent, its

@@ -4,14 +4,10 @@
 
 Parts (several may be given; each prints lines tagged with its name):
 
-* ``micro``: the dense kernels of the condensed QP step, jitted and batched
-  as the sweep batches them (B = 270 problems, N = 50): Cholesky of the
-  300 x 300 reduced Hessian, its two triangular solves, LU, and the whole
-  ``condensed_solve`` and ``riccati_solve`` (unroll 1, 5, 10, 50); median of
-  10 calls after a warm-up.
-* ``fused``: the fused Riccati kernel (``kkt_solver="fused"``) on the same
-  batch: its largest relative difference from ``riccati_solve`` and its
-  median time per Triton warp count (1, 2, 4, 8), then the best warp count.
+* ``fused``: the fused Riccati kernel (``kkt_solver="fused"``) on the
+  sweep's batch (B = 270 problems, N = 50): its largest relative difference
+  from ``riccati_solve`` and its median time per Triton warp count (1, 2, 4,
+  8), then padded against ragged (``n_active``) on the sweep's horizon mix.
 * ``loop``: one padded program per model (strategy pad, lanes 0, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
@@ -22,25 +18,13 @@ Parts (several may be given; each prints lines tagged with its name):
   the host (launches, loop predicates).  The profiler's own overhead inflates
   the wall time, not the kernel times.  The same events summed by pipeline
   stage (:func:`aggregate_scopes`): the ``jax.named_scope("sf_...")`` labels
-  of jaxsf.simulation.loop_step (sensor, estimate, mpc, plant) and, inside
+  of jaxsf.simulation's loop step (sensor, estimate, mpc, plant) and, inside
   the interior-point iteration of jaxsf.solver.solve, ip_qp (QP data and
   step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
   events and events per iteration (launches are what a GPU step pays for);
   leaf events only, so a CPU trace's control-flow thunks are not counted
   twice.  ``--lanes 1`` profiles the CPU sweep's run-by-run form (its trace
-  holds every run's events: limit it with ``--seeds``).  Measured on the
-  2-core CPU (``trace --models rbfn --kkt-solver riccati --lanes 1 --seeds
-  0``, 9 runs, 5 steps, 630 iterations): sf_ip_qp 224.6 ms in 573 events
-  per iteration (the Riccati scans' per-stage thunks), derivatives 26.9 ms,
-  line search 21.8 ms, estimate 15.7 ms, update 10.2 ms, sensor 7.1 ms.
-
-Measured on one H100 (docs/results/h100_session6/profile.txt): device busy
-255.7 ms in 5 RBFN steps (90 runs, N = 50, condensed), about what a step
-takes without the profiler (~51 of ~58 ms), so the GPU sweep is bound by
-kernel time, spread over many small kernels; the largest are cuBLAS batched
-triangular solves (21 %) and cuSOLVER batched Cholesky (18 %).  XLA's
-while-loop command buffers (``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``)
-changed a batched solve by 3 %.
+  holds every run's events: limit it with ``--seeds``).
 """
 from __future__ import annotations
 
@@ -58,7 +42,7 @@ import numpy as np
 
 from sims.common import KKT_CHOICES, kkt_solver
 
-PARTS = ("micro", "fused", "loop", "trace")
+PARTS = ("fused", "loop", "trace")
 
 
 def read_trace(path: str) -> list:
@@ -203,40 +187,6 @@ def _median_ms(f, *args, repeats: int = 10) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def micro(batch: int = 270, N: int = 50):
-    import jax
-    import jax.numpy as jnp
-
-    from jaxsf import solver
-
-    n = 6 * N
-    key = jax.random.PRNGKey(0)
-    A = jax.random.normal(key, (batch, n, n)) / np.sqrt(n)
-    H = A @ jnp.swapaxes(A, 1, 2) + jnp.eye(n)
-    g = jax.random.normal(key, (batch, n, 1))
-    chol = jax.jit(jnp.linalg.cholesky)
-    L = chol(H)
-    trsm = jax.jit(lambda L, g: jax.scipy.linalg.solve_triangular(L, g, lower=True))
-    def chol_solve(H, g):  # the condensed step's factor-and-solve
-        L = jnp.linalg.cholesky(H)
-        y = jax.scipy.linalg.solve_triangular(L, g, lower=True)
-        return jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T")
-
-    both = jax.jit(chol_solve)
-    lu = jax.jit(jnp.linalg.solve)
-    print(f"micro cholesky B={batch} {n}x{n}: {_median_ms(chol, H):.3f} ms; one trsm {_median_ms(trsm, L, g):.3f} ms;"
-          f" cholesky + 2 trsm {_median_ms(both, H, g):.3f} ms; LU solve {_median_ms(lu, H, g):.3f} ms", flush=True)
-    Q = jax.random.normal(key, (batch, N, 12, 12))
-    Q = Q @ jnp.swapaxes(Q, -1, -2) + jnp.eye(12)
-    q, R, r = jax.random.normal(key, (batch, N, 12)), jnp.ones((batch, N, 6)), jax.random.normal(key, (batch, N, 6))
-    fc = jax.jit(jax.vmap(lambda *a: solver.condensed_solve(0.01, *a)))
-    line = f"micro condensed_solve B={batch} N={N}: {_median_ms(fc, Q, q, R, r):.3f} ms; riccati_solve"
-    for u in (1, 5, 10, 50):
-        fr = jax.jit(jax.vmap(lambda *a, u=u: solver.riccati_solve(0.01, *a, unroll=u)))
-        line += f" unroll {u} {_median_ms(fr, Q, q, R, r):.3f} ms;"
-    print(line, flush=True)
-
-
 def fused(batch: int = 270, N: int = 50):
     """The fused Riccati kernel (jaxsf.riccati_kernel) against riccati_solve:
     largest relative difference of the step on fresh random SPD problems,
@@ -253,7 +203,6 @@ def fused(batch: int = 270, N: int = 50):
     q, r = jax.random.normal(k2, (batch, N, 12)), jax.random.normal(k4, (batch, N, 6))
     R = 0.5 + jax.random.uniform(k3, (batch, N, 6))
     ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
-    from jaxsf.riccati_kernel import LAYOUTS
     from jaxsf.config import SweepConfig
 
     # The sweep's batch: 30 problems of each of its 9 horizons, padded to N
@@ -263,33 +212,31 @@ def fused(batch: int = 270, N: int = 50):
     act = (jnp.arange(N)[None, :] < n_act[:, None])
     Qm, qm = jnp.where(act[..., None, None], Q, 0.0), jnp.where(act[..., None], q, 0.0)
     Rm, rm = jnp.where(act[..., None], R, 1.0), jnp.where(act[..., None], r, 0.0)
-    for lay in LAYOUTS:
-        line = f"micro fused {lay} B={batch} N={N}:"
-        best = (float("inf"), None)
-        for w in (1, 2, 4, 8):
-            f = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a, num_warps=w, layout=lay)))
-            try:
-                got = f(Q, q, R, r)
-                err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
-                ms = _median_ms(f, Q, q, R, r)
-                line += f" warps {w} {ms:.3f} ms (rel diff {err:.1e});"
-                if err <= 1e-10:
-                    best = min(best, (ms, w))
-            except Exception as exc:  # a Triton lowering failure is a result here, not a crash
-                line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
-        print(line, flush=True)
-        print(f"micro fused {lay} best_warps {best[1]}", flush=True)
-        w = best[1] or 2
-        fp = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a, num_warps=w, layout=lay)))
-        fr = jax.jit(jax.vmap(lambda *a, w=w, lay=lay: riccati_solve_fused(0.01, *a[:4], num_warps=w, n_active=a[4],
-                                                                          layout=lay)))
+    line = f"fused B={batch} N={N}:"
+    best = (float("inf"), None)
+    for w in (1, 2, 4, 8):
+        f = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a, num_warps=w)))
         try:
-            same = all(bool(jnp.all(a == b)) for a, b in zip(fp(Qm, qm, Rm, rm), fr(Qm, qm, Rm, rm, n_act)))
-            print(f"micro fused {lay} horizons {hs} x {batch // len(hs)}, warps {w}: padded "
-                  f"{_median_ms(fp, Qm, qm, Rm, rm):.3f} ms; ragged {_median_ms(fr, Qm, qm, Rm, rm, n_act):.3f} ms; "
-                  f"bitwise equal {same}", flush=True)
-        except Exception as exc:  # noqa: BLE001
-            print(f"micro fused {lay} ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
+            got = f(Q, q, R, r)
+            err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
+            ms = _median_ms(f, Q, q, R, r)
+            line += f" warps {w} {ms:.3f} ms (rel diff {err:.1e});"
+            if err <= 1e-10:
+                best = min(best, (ms, w))
+        except Exception as exc:  # a Triton lowering failure is a result here, not a crash
+            line += f" warps {w} failed: {type(exc).__name__}: {str(exc)[:300]};"
+    print(line, flush=True)
+    print(f"fused best_warps {best[1]}", flush=True)
+    w = best[1] or 2
+    fp = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a, num_warps=w)))
+    fr = jax.jit(jax.vmap(lambda *a, w=w: riccati_solve_fused(0.01, *a[:4], num_warps=w, n_active=a[4])))
+    try:
+        same = all(bool(jnp.all(a == b)) for a, b in zip(fp(Qm, qm, Rm, rm), fr(Qm, qm, Rm, rm, n_act)))
+        print(f"fused horizons {hs} x {batch // len(hs)}, warps {w}: padded "
+              f"{_median_ms(fp, Qm, qm, Rm, rm):.3f} ms; ragged {_median_ms(fr, Qm, qm, Rm, rm, n_act):.3f} ms; "
+              f"bitwise equal {same}", flush=True)
+    except Exception as exc:  # noqa: BLE001
+        print(f"fused ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
 
 
 def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0, seeds=None):
@@ -308,10 +255,7 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
 
 
 def _label(mpc: Dict) -> str:
-    from jaxsf.config import DEFAULT_RICCATI_LAYOUT
-
-    lay = f" {mpc.get('riccati_layout', DEFAULT_RICCATI_LAYOUT)}" if mpc["kkt_solver"] == "fused" else ""
-    return f"{mpc['kkt_solver']}{lay} ls{mpc.get('ls_batch', 1)}"
+    return f"{mpc['kkt_solver']} ls{mpc.get('ls_batch', 1)}"
 
 
 def loop(models, mpc: Dict, chunk: int = 25, lanes: int = 0, seeds=None):
@@ -369,8 +313,6 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes:
 
 
 def _parse(argv):
-    from jaxsf.config import DEFAULT_RICCATI_LAYOUT, RICCATI_LAYOUTS
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts", nargs="+", choices=PARTS)
     ap.add_argument("--kkt-solver", default="auto", choices=KKT_CHOICES,
@@ -380,8 +322,6 @@ def _parse(argv):
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
-    ap.add_argument("--riccati-layout", default=DEFAULT_RICCATI_LAYOUT, choices=RICCATI_LAYOUTS,
-                    help="data layout of the fused kernel (MPCConfig.riccati_layout)")
     ap.add_argument("--lanes", type=int, default=0,
                     help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
                          "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
@@ -390,19 +330,18 @@ def _parse(argv):
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     args = _parse(argv)
     import jax
 
-    import jaxsf  # noqa: F401  (float64)
 
-    mpc = {"kkt_solver": kkt_solver(args.kkt_solver), "num_warps": args.num_warps,
-           "ls_batch": args.ls_batch, "riccati_layout": args.riccati_layout}
+    mpc = {"kkt_solver": kkt_solver(args.kkt_solver), "num_warps": args.num_warps, "ls_batch": args.ls_batch}
 
     print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}")
     for part in args.parts:
-        if part == "micro":
-            micro()
-        elif part == "fused":
+        if part == "fused":
             fused()
         elif part == "loop":
             loop(args.models, mpc, lanes=args.lanes, seeds=args.seeds)

@@ -283,6 +283,9 @@ def _parse(argv):
 
 
 def main(argv=None) -> int:
+    from jaxsf import runtime
+
+    runtime.setup()
     args = _parse(argv)
     if args.fps <= 0 or args.width < 16 or args.height < 16:
         raise SystemExit("--fps must be > 0 and --width/--height >= 16")

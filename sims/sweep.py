@@ -24,20 +24,9 @@ import platform
 import sys
 import time
 
-# A worker process pins itself to the cores its parent chose (worker_cpus)
-# before numpy or jax start any thread: threads inherit the affinity of the
-# thread that creates them.  (Not a Popen preexec_fn: that forks a process
-# whose parent runs JAX's threads.)
-if os.environ.get("JAXSF_WORKER_CPUS") and hasattr(os, "sched_setaffinity"):
-    os.sched_setaffinity(0, {int(c) for c in os.environ["JAXSF_WORKER_CPUS"].split(",")})
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from sims.common import add_solver_options, apply_solver_options, gpu_command_buffers, gpu_memory_on_demand, use_all_cpu_cores  # noqa: E402
-
-use_all_cpu_cores()  # before jax is imported
-gpu_command_buffers()
-gpu_memory_on_demand()
+from sims.common import add_set_option, add_solver_options, apply_sets, apply_solver_options
 
 
 def _parse(argv):
@@ -75,6 +64,7 @@ def _parse(argv):
                                                  "sweep's own in Fig. 6")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
     add_solver_options(p)
+    add_set_option(p)
     p.add_argument("--lanes", type=int, default=None,
                    help="runs vmapped side by side per device; 0: all (default on a GPU), 1: one after "
                         "another (default on a CPU, the faster there)")
@@ -124,7 +114,7 @@ def configs(args, amplitude=None):
     amp = amplitude if amplitude is not None else args.amplitude
     if amp is not None:
         cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
-    cfg = apply_solver_options(cfg, args)
+    cfg = apply_solver_options(apply_sets(cfg, args.set), args)
     if args.weights:
         from jaxsf.tuning import load_weights
 
@@ -228,8 +218,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
             "workers": workers,
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, {jax.devices()[0].platform}",
             "strategy": strategy, "mixed": mixed, "plant": plant, "amplitude": cfg.surface.amplitude,
-            "n_steps": cfg.sim.n_steps, "unroll": cfg.mpc.unroll,
-            "kkt_solver": cfg.mpc.kkt_solver, "ls_batch": cfg.mpc.ls_batch, "riccati_layout": cfg.mpc.riccati_layout,
+            "n_steps": cfg.sim.n_steps, "kkt_solver": cfg.mpc.kkt_solver, "ls_batch": cfg.mpc.ls_batch,
             "lanes": lanes, "host_max_rss_mib": max([_max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
             **{f"device_{k}": v for k, v in report.device_memory().items()}}
     # With workers the programs ran in the workers: peak device memory is the
@@ -299,6 +288,7 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
 
     from tqdm.auto import tqdm
 
+    from jaxsf import runtime
     from jaxsf.sweep import RunStore, all_keys, config_fingerprint
 
     store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
@@ -319,13 +309,11 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     pin = args.pin and hasattr(os, "sched_setaffinity")
     for i in range(n):
         spec = f"{i}/{n} {os.path.abspath(out)} {cfg.surface.amplitude!r} {token}"
-        cmd = [sys.executable, "-m", "sims.sweep", *args.argv, "--worker", spec, "--no-progress"]
+        argv = [*args.argv, "--worker", spec, "--no-progress"]
+        cmd = (runtime.pinned_command(worker_cpus(i, n), "sims.sweep", argv) if pin
+               else [sys.executable, "-m", "sims.sweep", *argv])
         log = open(os.path.join(wdir, f"w{i}.log"), "w")
-        env_i = dict(env)
-        env_i.pop("JAXSF_WORKER_CPUS", None)
-        if pin:  # applied by the worker at import, see the top of this module
-            env_i["JAXSF_WORKER_CPUS"] = ",".join(map(str, sorted(worker_cpus(i, n))))
-        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_i), log))
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
     bar = tqdm(total=len(keys), initial=count(), desc=f"sweep ({n} workers)", unit="run", disable=not progress)
     try:
         while any(p.poll() is None for p, _ in procs):
@@ -520,21 +508,16 @@ def program_cache_dir():
     return os.path.join(d, "exported") if d else None
 
 
-def _enable_compile_cache():
-    """Persistent XLA compilation cache (JAXSF_JAX_CACHE_DIR, default
-    ~/.cache/jaxsf/jax; empty disables): a resumed sweep skips the compile.
-    The traced programs are kept beside it (:func:`program_cache_dir`)."""
-    d = _cache_dir()
-    if d:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def main(argv=None):
     args = _parse(sys.argv[1:] if argv is None else argv)
-    _enable_compile_cache()
+    from jaxsf import runtime
+
+    # One XLA CPU device per core, so a one-process CPU sweep shards its runs
+    # over every core (a worker's environment already names one device);
+    # the persistent compilation cache (JAXSF_JAX_CACHE_DIR, default
+    # ~/.cache/jaxsf/jax; empty disables), beside which the traced programs
+    # are kept (program_cache_dir).
+    runtime.setup(cpu_devices=os.cpu_count() or 1, compile_cache=_cache_dir())
     try:
         if args.worker:
             return worker_main(args)

@@ -80,6 +80,9 @@ def _device_peak() -> str:
 
 
 def main(argv=None):
+    from jaxsf import runtime
+
+    runtime.setup()
     a = parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     cfg = ExperimentConfig()

@@ -15,7 +15,7 @@ import os
 import shutil
 import tempfile
 
-import jax
+from jaxsf import runtime
 
 _ENV = "JAXSF_TEST_XLA_CACHE_DIR"
 _ENABLED = os.environ.get("JAXSF_TEST_COMPILE_CACHE", "1") != "0"
@@ -24,9 +24,9 @@ _ENABLED = os.environ.get("JAXSF_TEST_COMPILE_CACHE", "1") != "0"
 _OWNER = _ENABLED and _ENV not in os.environ
 if _OWNER:
     os.environ[_ENV] = tempfile.mkdtemp(prefix="jaxsf-test-xla-cache-")
-if _ENABLED:
-    jax.config.update("jax_compilation_cache_dir", os.environ[_ENV])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# The process-wide settings of the command-line tools (float64, the XLA:CPU
+# flags), the compilation cache where enabled.
+runtime.setup(gpu=False, compile_cache=os.environ[_ENV] if _ENABLED else None)
 
 
 def pytest_unconfigure(config):

@@ -3,7 +3,7 @@ import pytest
 
 
 @pytest.mark.parametrize("backend, kind, want", [("cpu", "cpu", "riccati"), ("gpu", "NVIDIA H100 80GB HBM3", "fused"),
-                                                  ("gpu", "AMD Instinct MI300X", "condensed")])
+                                                  ("gpu", "AMD Instinct MI300X", "riccati")])
 def test_auto_kkt_solver_follows_the_backend(monkeypatch, backend, kind, want):
     import types
 
@@ -14,7 +14,7 @@ def test_auto_kkt_solver_follows_the_backend(monkeypatch, backend, kind, want):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     monkeypatch.setattr(jax, "devices", lambda *a: [types.SimpleNamespace(device_kind=kind)])
     assert kkt_solver("auto") == want
-    assert kkt_solver("condensed") == "condensed"  # an explicit choice is kept
+    assert kkt_solver("fused") == "fused"  # an explicit choice is kept
 
 
 
@@ -26,8 +26,8 @@ def test_solver_options_reach_the_config():
 
     p = argparse.ArgumentParser()
     add_solver_options(p)
-    cfg = apply_solver_options(default_config(), p.parse_args(["--ls-batch", "5", "--kkt-solver", "condensed"]))
-    assert (cfg.mpc.ls_batch, cfg.mpc.kkt_solver, cfg.mpc.num_warps) == (5, "condensed", 2)
+    cfg = apply_solver_options(default_config(), p.parse_args(["--ls-batch", "5", "--kkt-solver", "fused"]))
+    assert (cfg.mpc.ls_batch, cfg.mpc.kkt_solver, cfg.mpc.num_warps) == (5, "fused", 2)
     with pytest.raises(ValueError, match="ls_batch"):
         apply_solver_options(default_config(), p.parse_args(["--ls-batch", "13"]))
 
@@ -47,35 +47,3 @@ def test_ls_batch_default_follows_the_backend(monkeypatch, backend, given, want)
     add_solver_options(p)
     argv = ["--kkt-solver", "riccati"] + ([] if given is None else ["--ls-batch", str(given)])
     assert apply_solver_options(default_config(), p.parse_args(argv)).mpc.ls_batch == want
-
-
-def test_gpu_command_buffers_flag(monkeypatch):
-    """The sweep CLI adds the while-loop command-buffer flag to XLA_FLAGS,
-    keeping the other flags, and leaves a user's own choice alone."""
-    from sims.common import gpu_command_buffers
-
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    gpu_command_buffers()
-    import os
-
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
-                                               "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"]
-    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=")
-    gpu_command_buffers()
-    assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer="
-
-
-def test_gpu_memory_on_demand(monkeypatch):
-    """The sweep CLI turns XLA's device-memory preallocation off unless the
-    user set XLA_PYTHON_CLIENT_PREALLOCATE, whose value it then keeps."""
-    import os
-
-    from sims.common import gpu_memory_on_demand
-
-    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
-    gpu_memory_on_demand()
-    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
-    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "true")
-    gpu_memory_on_demand()
-    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
-

@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf.config import (EstimatorConfig, ExperimentConfig, MPCConfig, RobotConfig, SimConfig, SurfaceConfig,
                           SweepConfig, TaskConfig, ToolConfig, default_config, default_sweep)
 
@@ -58,7 +57,6 @@ def test_defaults_equal_spec():
     (MPCConfig, dict(kkt_solver="lu"), "kkt_solver"),
     (MPCConfig, dict(num_warps=3), "num_warps"),
     (MPCConfig, dict(num_warps=2.0), "num_warps"),
-    (MPCConfig, dict(riccati_layout="sparse"), "riccati_layout"),
     (MPCConfig, dict(ls_batch=0), "ls_batch"),
     (MPCConfig, dict(max_ls=4, ls_batch=5), "ls_batch"),
     (SweepConfig, dict(horizons=(1, 0)), "horizons"),
@@ -116,7 +114,7 @@ RANGE_CASES = [
     (MPCConfig, dict(max_ls=4, ls_batch=5), "ls_batch must be an integer in [1, 4], got 5"),
     (MPCConfig, dict(num_warps=3), "num_warps must be one of (1, 2, 4, 8), got 3"),
     (MPCConfig, dict(mu_cold=1e4), "mu_cold must be in (0, 1000.0], got 10000.0"),
-    (MPCConfig, dict(kkt_solver="lu"), "kkt_solver must be one of ('riccati', 'condensed', 'fused'), got 'lu'"),
+    (MPCConfig, dict(kkt_solver="lu"), "kkt_solver must be one of ('riccati', 'fused'), got 'lu'"),
     (EstimatorConfig, dict(buffer_len=0), "buffer_len must be an integer in [1, 100000], got 0"),
     (EstimatorConfig, dict(eps_init=60.0), "eps_init must be in [eps_min, eps_max] = [1.0, 50.0], got 60.0"),
     (EstimatorConfig, dict(gate_floor=-0.1), "gate_floor must be in [0, 10.0], got -0.1"),
@@ -178,36 +176,65 @@ def test_garbage_raises_valueerror_or_constructs(data):
     assert hash(obj) == hash(dataclasses.replace(obj))
 
 
-def _xla_flags_after_import(**env):
+def _after_setup(setup="gpu=False", **env):
+    """(XLA_FLAGS before and after ``import jaxsf``, XLA_FLAGS after
+    ``jaxsf.runtime.setup(<setup>)``, x64 before and after it) in a fresh
+    interpreter with the environment ``env``."""
     import os
     import subprocess
     import sys
 
-    e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSF_KEEP_XLA_FLAGS")}
+    e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSF_KEEP_XLA_FLAGS",
+                                                           "XLA_PYTHON_CLIENT_PREALLOCATE")}
     e.update(env)
-    code = "import os, jaxsf; print(repr(os.environ.get('XLA_FLAGS')))"
+    code = ("import os; f0 = os.environ.get('XLA_FLAGS'); import jaxsf, jax; f1 = os.environ.get('XLA_FLAGS'); "
+            "x0 = jax.config.read('jax_enable_x64'); "
+            f"jaxsf.runtime.setup({setup}); "
+            "print(repr((f0, f1, os.environ.get('XLA_FLAGS'), x0, jax.config.read('jax_enable_x64'), "
+            "os.environ.get('XLA_PYTHON_CLIENT_PREALLOCATE'))))")
     out = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     return eval(out.stdout.strip().splitlines()[-1])
 
 
-def test_import_sets_cpu_flags_unless_told_otherwise():
-    """``import jaxsf`` adds --xla_cpu_experimental_ynn_fusion_type= and
-    --xla_cpu_use_fusion_emitters=false (the CPU speed settings of
-    jaxsf/__init__.py) on a jaxlib known to have them, keeps other flags,
-    leaves a flag alone that XLA_FLAGS already sets (adding the other), and
-    leaves XLA_FLAGS alone when JAXSF_KEEP_XLA_FLAGS is set."""
+def test_import_changes_nothing_and_setup_applies_the_settings():
+    """``import jaxsf`` leaves XLA_FLAGS and x64 alone; ``runtime.setup``
+    enables x64 and adds --xla_cpu_experimental_ynn_fusion_type= and
+    --xla_cpu_use_fusion_emitters=false on a jaxlib known to have them,
+    keeps other flags, leaves a flag alone that XLA_FLAGS already sets
+    (adding the other), and leaves XLA_FLAGS alone when JAXSF_KEEP_XLA_FLAGS
+    is set; ``gpu`` adds the command-buffer flag and turns preallocation
+    off unless the user set it; ``cpu_devices`` and ``single_thread`` add
+    theirs."""
     from importlib import metadata
 
-    from jaxsf import _CPU_FLAGS_JAXLIB
+    from jaxsf.runtime import CPU_FLAGS_JAXLIB
 
-    known = tuple(int(v) for v in metadata.version("jaxlib").split(".")[:2]) in _CPU_FLAGS_JAXLIB
+    known = tuple(int(v) for v in metadata.version("jaxlib").split(".")[:2]) in CPU_FLAGS_JAXLIB
     ynn, emit = "--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_fusion_emitters=false"
-    assert _xla_flags_after_import() == (f"{ynn} {emit}" if known else None)
-    got = _xla_flags_after_import(XLA_FLAGS="--xla_cpu_enable_fast_math=false")
-    assert got == ("--xla_cpu_enable_fast_math=false" + (f" {ynn} {emit}" if known else ""))
+    cpu = f"{ynn} {emit}" if known else None
+    f0, f1, f2, x0, x1, pre = _after_setup()
+    assert (f0, f1, x0) == (None, None, False) and (f2, x1, pre) == (cpu, True, None)
+    mine = "--xla_cpu_enable_fast_math=false"
+    assert _after_setup(XLA_FLAGS=mine)[2] == mine + (f" {cpu}" if known else "")
     mine = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
-    assert _xla_flags_after_import(XLA_FLAGS=mine) == (f"{mine} {emit}" if known else mine)
-    mine2 = "--xla_cpu_use_fusion_emitters=true"
-    assert _xla_flags_after_import(XLA_FLAGS=mine2) == (f"{mine2} {ynn}" if known else mine2)
-    assert _xla_flags_after_import(JAXSF_KEEP_XLA_FLAGS="1") is None
+    assert _after_setup(XLA_FLAGS=mine)[2] == (f"{mine} {emit}" if known else mine)
+    assert _after_setup(JAXSF_KEEP_XLA_FLAGS="1")[2] is None
+    _, _, f2, _, _, pre = _after_setup("gpu=True, cpu_devices=3, single_thread=True")
+    assert f2.split()[-3:] == ["--xla_force_host_platform_device_count=3", "--xla_cpu_multi_thread_eigen=false",
+                               "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"] and pre == "false"
+    assert _after_setup("gpu=True", XLA_PYTHON_CLIENT_PREALLOCATE="true")[5] == "true"
+    assert _after_setup("gpu=True", XLA_FLAGS="--xla_gpu_enable_command_buffer=")[2].count("command_buffer") == 1
+
+
+def test_a_computation_without_float64_is_refused():
+    """Without runtime.setup (x64 off) the loop and the solver refuse to
+    start, naming what to call."""
+    import subprocess
+    import sys
+
+    code = ("import jaxsf; from jaxsf import simulation as sim, surfaces; cfg = jaxsf.default_config(); "
+            "r = sim.make_run(surfaces.make_bspline(0), surfaces.surface_frame(cfg.surface), cfg, 2); "
+            "sim.loop_init(sim.LoopStatic('quadratic', 2, cfg), r)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and "jaxsf.runtime.setup()" in out.stderr, out.stderr[-2000:]

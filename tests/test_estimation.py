@@ -9,7 +9,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
-import jaxsf  # noqa: F401  (float64)
 from jaxsf import estimation as E
 from jaxsf import models, surfaces
 from jaxsf.config import ExperimentConfig

@@ -17,7 +17,6 @@ require_casadi("fatrop")
 
 import jax  # noqa: E402
 
-import jaxsf  # noqa: E402,F401  (float64)
 from jaxsf import simulation as sim  # noqa: E402
 from jaxsf import solver  # noqa: E402
 from jaxsf.config import ExperimentConfig  # noqa: E402
@@ -110,12 +109,12 @@ def test_compare_ratio(cfg, store_dir):
 
 
 def test_fingerprint_ignores_the_jax_solver_speed_settings():
-    """FATROP runs do not depend on MPCConfig.unroll / kkt_solver, so stored
+    """FATROP runs do not depend on MPCConfig.kkt_solver / num_warps, so stored
     FATROP runs stay valid when those change; any other setting counts."""
     import dataclasses
 
     cfg = ExperimentConfig()
-    fast = cfg.replace(mpc=dataclasses.replace(cfg.mpc, unroll=7, kkt_solver="condensed"))
+    fast = cfg.replace(mpc=dataclasses.replace(cfg.mpc, num_warps=4, kkt_solver="fused"))
     assert fs.fingerprint(fast, STEPS) == fs.fingerprint(cfg, STEPS)
     other = cfg.replace(mpc=dataclasses.replace(cfg.mpc, tol=1e-8))
     assert fs.fingerprint(other, STEPS) != fs.fingerprint(cfg, STEPS)

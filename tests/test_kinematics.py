@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import kinematics as K
 from jaxsf import mjx_scene
 from jaxsf.config import RobotConfig, ToolConfig

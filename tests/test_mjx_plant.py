@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import kinematics as K
 from jaxsf import mjx_plant, mjx_scene, mjx_sensor, plants, sensor, tasks
 from jaxsf import simulation as sim

@@ -4,7 +4,6 @@ import mujoco
 import numpy as np
 import pytest
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import mjx_scene
 from jaxsf import surfaces as S
 

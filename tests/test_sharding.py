@@ -15,6 +15,7 @@ import dataclasses, json, sys
 import jax
 import jaxsf
 from jaxsf import sweep as sw
+jaxsf.runtime.setup(gpu=False)
 cfg = jaxsf.default_config()
 cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.2, follow_start=0.1))
 sweep = jaxsf.SweepConfig(seeds=(0, 1, 2), horizons=(1, 2), replicas=int(sys.argv[2]))

@@ -40,12 +40,12 @@ import jax.numpy as jnp  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as hst  # noqa: E402
 
-import jaxsf  # noqa: E402,F401  (float64)
 from jaxsf import estimation, ocp, sensor, solver, surfaces, tasks  # noqa: E402
 from jaxsf.config import ExperimentConfig  # noqa: E402
 from jaxsf.reference import casadi_ocp as ref  # noqa: E402
 from jaxsf.simulation import LoopStatic, make_run  # noqa: E402
-from sims.closed_loop_states import SteppedLoop, stack  # noqa: E402
+from sims.closed_loop_states import SteppedLoop  # noqa: E402
+from tests import kkt_oracles  # noqa: E402
 
 N = 20
 N_LOOP = 200  # closed-loop steps (covers the saturated phase, steps ~0..190 on surface 0)
@@ -438,23 +438,6 @@ def test_safe_input_limits(q, qd, u0, fb, status):
             assert np.all(np.abs(u[ok] - u0[ok]) <= 1e-9)
 
 
-@pytest.mark.parametrize("unroll", [3, 20])
-def test_riccati_unroll_changes_nothing_but_speed(unroll):
-    """MPCConfig.unroll only unrolls the Riccati scans: the step equals the
-    rolled recursion's to round-off (1e-12 relative) on a random SPD LQ problem."""
-    rng = np.random.default_rng(7)
-    n = 20
-    G = rng.normal(size=(n, 12, 12))
-    Q = jnp.asarray(np.einsum("nij,nkj->nik", G, G) + 1e-3 * np.eye(12))
-    q, R, r = (jnp.asarray(rng.normal(size=(n, 12))), jnp.asarray(rng.uniform(1e-6, 1.0, (n, 6))),
-               jnp.asarray(rng.normal(size=(n, 6))))
-    dU1, dX1 = jax.jit(solver.riccati_solve, static_argnums=0)(0.01, Q, q, R, r)
-    dU2, dX2 = jax.jit(solver.riccati_solve, static_argnums=0, static_argnames="unroll")(0.01, Q, q, R, r,
-                                                                                        unroll=unroll)
-    for a, b in ((dU1, dU2), (dX1, dX2)):
-        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-12 * np.max(np.abs(np.asarray(a)))
-
-
 def _sequential_backtrack(phi, a_p, phi0, dphi, slack, max_ls):
     """The textbook loop (Python floats): halve until Armijo holds, at most max_ls times."""
     a, k = a_p, 0
@@ -531,21 +514,23 @@ def _random_lq(rng, n, indefinite=False):
 
 
 @pytest.mark.parametrize("n", [1, 2, 9, 50])
-def test_condensed_solve_equals_riccati(n):
-    """The dense condensed KKT solve (MPCConfig.kkt_solver="condensed") and
-    the Riccati recursion solve the same barrier QP: steps equal to 1e-10
-    relative on random SPD LQ problems; both give a non-finite step when the
-    reduced Hessian is indefinite (the solver's Gauss-Newton fallback test)."""
+def test_riccati_equals_the_dense_condensed_solve(n):
+    """The Riccati recursion and an independent dense solve of the same
+    barrier QP (tests/kkt_oracles.py: states condensed out, Cholesky of the
+    6N x 6N reduced Hessian) give steps equal to 1e-10 relative on random
+    SPD LQ problems; the oracle's own residual against a numpy dense solve
+    is 1e-9; both give a non-finite step when the reduced Hessian is
+    indefinite (the solver's Gauss-Newton fallback test)."""
     rng = np.random.default_rng(11 + n)
     dU1, dX1 = jax.jit(solver.riccati_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
     rng = np.random.default_rng(11 + n)
-    dU2, dX2 = jax.jit(solver.condensed_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
+    dU2, dX2 = jax.jit(kkt_oracles.condensed_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
     for a, b in ((dU1, dU2), (dX1, dX2)):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) <= 1e-10 * np.max(np.abs(np.asarray(a)))
     # the residual of the condensed system itself, against a numpy dense solve
     rng = np.random.default_rng(11 + n)
     Q, q, R, r = (np.asarray(a) for a in _random_lq(rng, n))
-    C = solver.condensing_matrix(0.01, n)
+    C = kkt_oracles.condensing_matrix(0.01, n)
     G = np.zeros((n, 12, n, 6))
     for k in range(n):
         for i in range(n):
@@ -559,14 +544,13 @@ def test_condensed_solve_equals_riccati(n):
     rng = np.random.default_rng(3)
     bad = _random_lq(rng, n, indefinite=True)
     assert not np.all(np.isfinite(np.asarray(solver.riccati_solve(0.01, *bad)[0])))
-    assert not np.all(np.isfinite(np.asarray(solver.condensed_solve(0.01, *bad)[0])))
+    assert not np.all(np.isfinite(np.asarray(kkt_oracles.condensed_solve(0.01, *bad)[0])))
 
 
-@pytest.mark.parametrize("layout", ["blocked", "dense"])
 @pytest.mark.parametrize("n", [1, 2, 9, 50])
-def test_fused_riccati_kernel_equals_riccati(n, layout):
+def test_fused_riccati_kernel_equals_riccati(n):
     """The fused Riccati kernel (jaxsf.riccati_kernel, Pallas; interpreted off
-    a GPU) in either layout, vmapped over a batch of 3 as the sweep runs it,
+    a GPU), vmapped over a batch of 3 as the sweep runs it,
     gives the steps of riccati_solve to 1e-10 relative on random SPD LQ
     problems, and a non-finite step when the reduced Hessian is indefinite."""
     from jaxsf.riccati_kernel import riccati_solve_fused
@@ -575,13 +559,13 @@ def test_fused_riccati_kernel_equals_riccati(n, layout):
     probs = [_random_lq(rng, n) for _ in range(3)]
     Q, q, R, r = (jnp.stack(a) for a in zip(*probs))
     ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
-    got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, layout=layout)))(Q, q, R, r)
+    got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
     for a, b in zip(ref, got):
         a, b = np.asarray(a), np.asarray(b)
         assert a.shape == b.shape
         assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))
     bad = _random_lq(np.random.default_rng(3), n, indefinite=True)
-    assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad, layout=layout)[0])))
+    assert not np.all(np.isfinite(np.asarray(riccati_solve_fused(0.01, *bad)[0])))
 
 
 def _padded_lq(rng, n, N):
@@ -592,9 +576,8 @@ def _padded_lq(rng, n, N):
     return (pad(Q, 0.0), pad(q, 0.0), pad(R, 1.0), pad(r, 0.0)), (Q, q, R, r)
 
 
-@pytest.mark.parametrize("layout", ["blocked", "dense"])
-def test_fused_riccati_kernel_ragged_equals_padded(layout):
-    """With n_active the fused kernel (either layout) sweeps only the active stages of each
+def test_fused_riccati_kernel_ragged_equals_padded():
+    """With n_active the fused kernel sweeps only the active stages of each
     problem of a mixed-horizon batch (n = 1, 7, 50 of N = 50): dU and dX are
     those of the padded sweep to the bit, and the active part equals
     riccati_solve of the unpadded problem to 1e-10 relative."""
@@ -605,8 +588,8 @@ def test_fused_riccati_kernel_ragged_equals_padded(layout):
     probs = [_padded_lq(rng, n, N) for n in ns]
     Q, q, R, r = (jnp.stack(a) for a in zip(*[p for p, _ in probs]))
     nact = jnp.asarray(ns)
-    padded = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a, layout=layout)))(Q, q, R, r)
-    ragged = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], n_active=a[4], layout=layout)))(
+    padded = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
+    ragged = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], n_active=a[4])))(
         Q, q, R, r, nact)
     for a, b in zip(padded, ragged):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -618,9 +601,8 @@ def test_fused_riccati_kernel_ragged_equals_padded(layout):
         assert np.all(np.asarray(ragged[0])[i, n:] == 0.0)
 
 
-@pytest.mark.parametrize("layout", ["blocked", "dense"])
 @pytest.mark.parametrize("ragged", [False, True])
-def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged, layout):
+def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged):
     """Without a GPU: the vmapped kernel, padded or ragged (n_active), lowers for CUDA (Pallas -> Triton IR,
     where unsupported ops or non-power-of-two blocks fail) to exactly one
     Triton custom call whose grid is the batch.  Compiling that IR to PTX
@@ -633,7 +615,7 @@ def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged, layout)
     args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)),
             jnp.asarray([1, 2, 30, 50]))
     f = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a[:4], num_warps=2, interpret=False,
-                                                        n_active=a[4] if ragged else None, layout=layout)))
+                                                        n_active=a[4] if ragged else None)))
     txt = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     calls = re.findall(r"custom_call @__gpu\$xla\.gpu\.triton", txt)
     assert len(calls) == 1, txt[:2000]
@@ -648,15 +630,14 @@ def _blockdiag(Q):
     return out
 
 
-@pytest.mark.parametrize("kkt", ["condensed", "fused"])
 @pytest.mark.parametrize("kind", KINDS)
-def test_other_kkt_solvers_match_ipopt_and_riccati(small, kind, kkt):
-    """The whole SQP with the condensed linear solver and with the fused
-    Riccati kernel (in Pallas' interpreter here): the same acceptance checks
-    against IPOPT as the default (objective, IPOPT-scaled KKT), and the same
-    solutions as the Riccati solver (objective to 1e-9 relative)."""
+def test_fused_kkt_solver_matches_ipopt_and_riccati(small, kind):
+    """The whole SQP with the fused Riccati kernel (in Pallas' interpreter
+    here): the same acceptance checks against IPOPT as the default
+    (objective, IPOPT-scaled KKT), and the same solutions as the Riccati
+    solver (objective to 1e-9 relative)."""
     inst, s_ric = small[kind]
-    cfg = dataclasses.replace(CFG.mpc, kkt_solver=kkt)
+    cfg = dataclasses.replace(CFG.mpc, kkt_solver="fused")
     sol, status, stats = jax.block_until_ready(batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"]))
     s = dict(sol=sol, status=np.asarray(status), stats=stats, ipopt=s_ric["ipopt"])
     idx = list(range(len(inst["label"])))

@@ -4,7 +4,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import kinematics as K
 from jaxsf import surfaces as S
 from jaxsf import tasks

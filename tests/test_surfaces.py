@@ -6,7 +6,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import models
 from jaxsf import surfaces as S
 from jaxsf.config import SurfaceConfig

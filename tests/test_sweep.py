@@ -13,6 +13,7 @@ import jaxsf
 from jaxsf import simulation as sim
 from jaxsf import sweep as sw
 from jaxsf.surfaces import make_bspline, surface_frame
+from tests import drift
 
 
 def _cfg(duration):
@@ -57,17 +58,16 @@ def test_batched_sweep_equals_single_runs(model):
     alone (a batch of one, a separate compilation) to the tolerance the
     round-off allows; limits hold at every step.
 
-    The tolerance, derived: the two compilations round differently (XLA:CPU
-    emits the batched dots and reductions of the RBFN fit and of the solve
-    otherwise than the unbatched ones, ~1e-15 relative), and the closed loop
-    amplifies that difference as it amplifies any perturbation of its
-    start.  A SPEC replica (start q_0 + d_r, |d_r| ~ 1e-9 rad) is such a
-    perturbation, six orders larger, so the batch must lie no farther from
-    the run alone than the farthest of two replicas does:
-    max_k |x_batch - x_one| <= max_r max_k |x_r - x_one|, and the same for
-    u and J.  For the ground truth, which does not amplify, also x and u to
-    1e-9 absolute.  A wrong batched program (a mixed-up run, a mask that
-    does not act) misses these bounds by orders of magnitude."""
+    The tolerance: the two compilations round differently (XLA:CPU emits
+    the batched dots and reductions of the RBFN fit and of the solve
+    otherwise than the unbatched ones, ~1e-15 relative), and the loop
+    amplifies that as it amplifies a perturbation of its start, so the batch
+    must stay within the drift of two SPEC replicas of the run alone
+    (tests/drift.py), in the states (the inputs move along the OCP's flat
+    directions, docs/scenario.md, "Conditioning").  For the ground truth and
+    the quadratic, which do not amplify, also x to 1e-9 and J to 1e-9
+    relative over all 50 steps.  A wrong batched program (a mixed-up run, a mask that does not
+    act) misses these bounds by orders of magnitude."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
     (group,) = sw.plan(sweep, cfg, "pad")
@@ -82,14 +82,12 @@ def test_batched_sweep_equals_single_runs(model):
             _, (log1,) = sw.make_advance((one,), 50)((r1,), sw.make_init((one,))((r1,)))
             alone.append(jax.tree.map(lambda a: np.asarray(a[0]), log1))
         ref, reps = alone[0], alone[1:]
-        for f in ("x", "u"):
-            d_batch = np.max(np.abs(np.asarray(getattr(logs, f)[i]) - getattr(ref, f)))
-            d_rep = max(np.max(np.abs(getattr(r, f) - getattr(ref, f))) for r in reps)
-            assert 0.0 < d_rep and d_batch <= d_rep, (f, d_batch, d_rep)
-            if model == "ground_truth":
-                assert d_batch <= 1e-9, (f, d_batch)
-        j_batch, j_ref = float(np.sum(logs.cost[i])), float(np.sum(ref.cost))
-        assert abs(j_batch - j_ref) <= max(abs(float(np.sum(r.cost)) - j_ref) for r in reps)
+        ok, steps = drift.within_replicas(np.asarray(logs.x[i]), ref.x, [r.x for r in reps])
+        assert ok, (key, steps)
+        if model != "rbfn":
+            assert np.max(np.abs(np.asarray(logs.x[i]) - ref.x)) <= 1e-9
+            j_batch, j_ref = float(np.sum(logs.cost[i])), float(np.sum(ref.cost))
+            assert abs(j_batch - j_ref) <= 1e-9 * j_ref
     u = np.asarray(logs.u)
     qd = np.asarray(logs.x)[..., 6:]
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max

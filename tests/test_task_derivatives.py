@@ -13,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxsf  # noqa: F401  (x64)
 from jaxsf import kinematics as K
 from jaxsf import models, surfaces, tasks
 from jaxsf.config import ExperimentConfig

@@ -114,11 +114,10 @@ def test_reference_test_files_skip_with_a_reason_without_ci():
 # ---------------------------------------------------------------- XLA_FLAGS of the timing tools
 
 def test_importing_the_timing_tools_leaves_the_environment_unchanged():
-    """``import jaxsf`` first: the package sets its own documented XLA:CPU
-    flags at import (jaxsf/__init__.py); what is checked is that the tools
-    add nothing on top, and that importing them initialises no backend."""
-    code = ("import os, jaxsf; from jax._src import xla_bridge as xb; before = dict(os.environ); "
-            "import sims.bench_mpc, sims.fatrop_sweep; after = dict(os.environ); "
+    """Importing the timing tools (and jaxsf) changes no environment
+    variable and initialises no backend."""
+    code = ("import os; before = dict(os.environ); import jaxsf; from jax._src import xla_bridge as xb; "
+            "import sims.bench_mpc, sims.fatrop_sweep, sims.sweep; after = dict(os.environ); "
             "assert after == before, {k: (before.get(k), after.get(k)) for k in set(before) | set(after) "
             "if before.get(k) != after.get(k)}; assert not xb.backends_are_initialized(); print('ok')")
     p = _python(code)
@@ -128,20 +127,21 @@ def test_importing_the_timing_tools_leaves_the_environment_unchanged():
 @pytest.mark.parametrize("module", ["sims.bench_mpc", "sims.fatrop_sweep"])
 def test_entry_point_sets_single_thread_flags_before_the_backend(module):
     """``python -m module --help`` (runpy, as ``-m`` runs it): the entry point
-    appends bench_mpc.XLA_SINGLE to XLA_FLAGS before anything initialises
-    JAX's backend, keeps the user's flags in front, and XLA accepts them (a
-    computation then runs)."""
+    appends the single-thread flag (jaxsf.runtime) to XLA_FLAGS before
+    anything initialises JAX's backend, keeps the user's flags in front, and
+    XLA accepts them (a computation then runs); once the backend runs,
+    setup adds nothing."""
     code = (f"import os, runpy, sys; sys.argv = ['{module}', '--help']\n"
             "from jax._src import xla_bridge as xb\n"
             f"try:\n    runpy.run_module('{module}', run_name='__main__', alter_sys=True)\n"
             "except SystemExit:\n    pass\n"
-            "from sims.bench_mpc import XLA_SINGLE, single_thread_xla\n"
+            "from jaxsf import runtime\n"
             "assert not xb.backends_are_initialized()\n"
             "flags = os.environ['XLA_FLAGS']\n"
             "assert flags.startswith('--xla_dump_disable_metadata=true '), flags\n"
-            "assert flags.count(XLA_SINGLE) == 1, flags\n"
+            "assert flags.count('--xla_cpu_multi_thread_eigen=false') == 1, flags\n"
             "import jax.numpy as jnp; assert float(jnp.ones(3).sum()) == 3.0\n"
-            "assert single_thread_xla() is False and os.environ['XLA_FLAGS'] == flags\n"
+            "assert runtime.setup(single_thread=True) is False and os.environ['XLA_FLAGS'] == flags\n"
             "print('ok')")
     p = _python(code, XLA_FLAGS="--xla_dump_disable_metadata=true")
     assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stdout + p.stderr
