@@ -298,3 +298,27 @@ def timing_from_records(records: Sequence[Dict], machine: str = "") -> Optional[
     if not mpc:
         return None
     return {"mpc": mpc, "estimator": est, "machine": machine}
+
+
+def markdown(rows: Sequence[Dict]) -> str:
+    """The claims as a Markdown table: claim, metric, verdict, and the
+    horizons (claim 3: the horizon steps) where it holds, is reversed, or
+    is undecided."""
+    out = ["| claim | metric | verdict | holds | reversed | undecided |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["claim"] in (1, 2):
+            cells = [_ns(r[HOLDS]), _ns(r[REVERSED]), _ns(r[UNDECIDED])]
+        elif r["claim"] == 3:
+            d = r["diminishing"]
+            dim = "" if d is None else f"; diminishing returns {d['verdict']}"
+            cells = [_ns(r["falls"]), _ns(r["rises"]), _ns(r["flat"]) + dim]
+        elif r["claim"] == 4:
+            cells = [f"{r['converged']}/{r['solves']} converged, {r['fallbacks']} fallbacks", "", ""]
+        elif r["verdict"] == "n/a":
+            cells = [r["measured"], "", ""]
+        else:
+            e = r["worst_estimator_p95_ms"]
+            cells = [f"worst p95: MPC {r['worst_mpc_p95_ms']:.3g} ms, estimator "
+                     + ("-" if e is None else f"{e:.3g} ms"), "", ""]
+        out.append(f"| {r['claim']}. {r['text']} | {r['metric'] or ''} | {r['verdict']} | " + " | ".join(cells) + " |")
+    return "\n".join(out)

@@ -1,4 +1,4 @@
-"""Configuration: frozen dataclasses holding every default of ``shared/SPEC.md``.
+"""Configuration: frozen dataclasses holding every default of ``docs/scenario.md``.
 
 Every dataclass validates itself at construction and raises a ``ValueError``
 that names the offending field and its allowed range.  Configuration objects
@@ -65,7 +65,7 @@ def _set(obj, name, value):
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """UR10, standard DH (SPEC "Robot"), limits of Table I, UR masses."""
+    """UR10, standard DH (docs/scenario.md, "Robot"), limits of Table I, UR masses."""
 
     d: Tuple[float, ...] = (0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922)
     a: Tuple[float, ...] = (0.0, -0.612, -0.5723, 0.0, 0.0, 0.0)
@@ -96,7 +96,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class ToolConfig:
-    """Task frame and line laser (SPEC "Frames")."""
+    """Task frame and line laser (docs/scenario.md, "Frames")."""
 
     task_offset: float = 0.20  # m along the flange z axis
     beam_x: Tuple[float, ...] = (-0.05, -0.025, 0.0, 0.025, 0.05)  # m, task frame
@@ -122,7 +122,7 @@ class ToolConfig:
 
 @dataclass(frozen=True)
 class SurfaceConfig:
-    """Ground-truth bicubic B-spline recipe and the surface frame (SPEC "Surfaces").
+    """Ground-truth bicubic B-spline recipe and the surface frame (docs/scenario.md, "Surfaces").
 
     ``frame_rotation`` (row-major 3x3) and ``frame_translation`` give the
     surface frame in the world: p_world = R p_surface + t (eq. 10).
@@ -232,7 +232,7 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Rolling buffer and local surface model (eq. 6, SPEC "Estimator")."""
+    """Rolling buffer and local surface model (eq. 6, docs/scenario.md, "Estimator")."""
 
     model: str = "rbfn"
     buffer_len: int = 100
@@ -244,7 +244,7 @@ class EstimatorConfig:
     eps_min: float = 1.0  # 1/m, box bound on the RBF shape parameters
     eps_max: float = 50.0  # 1/m
     centre_margin: float = 0.15  # m, centres stay within the buffer's xy box grown by this
-    # RBFN: also run the LM from the SPEC initial estimate placed on the newest
+    # RBFN: also run the LM from the scenario's initial estimate placed on the newest
     # scan and keep the lower cost (escapes local minima the warm start gets
     # trapped in as the buffer moves); see jaxsf.estimation.
     rbfn_restart: bool = True
@@ -255,7 +255,7 @@ class EstimatorConfig:
     # has small eps_i and c_i columns, is barely damped in those units, and
     # takes O(1) scaled steps driven by a gradient of round-off size; with
     # 10 warm-started trials per step the closed loop amplifies a 1e-9 rad
-    # start difference (SPEC replicas) into J_follow differing by up to 4x
+    # start difference (a replica, docs/scenario.md) into J_follow differing by up to 4x
     # (N = 20).  A floor of 1e-3 damps such weak directions: measured on
     # seeds 0..4 with 5 replicas (CPU), the largest replica spread of J_follow
     # drops from 75 % to 3 % at N = 20, 43 % to 10 % at N = 10 and 27 % to
@@ -267,7 +267,7 @@ class EstimatorConfig:
     # Outlier gate (jaxsf.estimation.gate_scan): a new point whose residual
     # against the current estimate exceeds max(gate_k * robust scale,
     # gate_floor) is not entered into the buffer, unless every point of its
-    # scan disagrees (then the surface moved).  Off by default: eq. 6 as in SPEC.
+    # scan disagrees (then the surface moved).  Off by default: eq. 6 as docs/scenario.md has it.
     outlier_gate: bool = False
     gate_k: float = 4.0  # multiples of 1.4826 * MAD of the buffer residuals
     gate_floor: float = 0.005  # m, smallest gate half-width
@@ -298,7 +298,7 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Closed loop (SPEC "Closed loop")."""
+    """Closed loop (docs/scenario.md, "Closed loop")."""
 
     duration: float = 6.0  # s
     dt: float = 0.01  # s
@@ -355,12 +355,12 @@ class ExperimentConfig:
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """The 270-run sweep (SPEC "The sweep")."""
+    """The 270-run sweep (docs/scenario.md, "The sweep")."""
 
     seeds: Tuple[int, ...] = tuple(range(10))
     models: Tuple[str, ...] = MODEL_KINDS
     horizons: Tuple[int, ...] = HORIZONS
-    # Perturbed replicas per run (SPEC "Sensitivity of a run to round-off"):
+    # Perturbed replicas per run (docs/scenario.md, "Sensitivity of a run to round-off"):
     # replica r = 1..replicas starts from q_0 + d_r, see replica_offset.
     replicas: int = 0
 
@@ -402,10 +402,10 @@ def replica_offset(seed: int, replica: int):
 
 
 def default_config() -> ExperimentConfig:
-    """The reference scenario of SPEC.md."""
+    """The reference scenario of docs/scenario.md."""
     return ExperimentConfig()
 
 
 def default_sweep() -> SweepConfig:
-    """The 270-run sweep of SPEC.md (seeds 0..9 x 3 models x 9 horizons)."""
+    """The 270-run sweep of docs/scenario.md (seeds 0..9 x 3 models x 9 horizons)."""
     return SweepConfig()

@@ -1,4 +1,4 @@
-"""Online surface estimation: rolling buffer and the fits of eq. 6 (SPEC "Estimator").
+"""Online surface estimation: rolling buffer and the fits of eq. 6 (docs/scenario.md, "Estimator").
 
 Every control step the newest laser scan is rolled into a fixed-shape buffer
 of the last ``L`` points (surface-frame coordinates [m]) and a local model
@@ -12,7 +12,7 @@ parameter for the quadratic (eq. 2) and only the weights ``a`` for the RBFN
 (static ``kind``):
 
 * ``estimator_init(kind, scan, cfg[, params])`` at t = 0: fills the buffer
-  with the first scan repeated (SPEC), sets the initial estimate and performs
+  with the first scan repeated (docs/scenario.md), sets the initial estimate and performs
   the t = 0 update, so the MPC can use ``state.params`` straight away;
 * ``estimator_step(kind, state, scan, cfg)`` at every later step.
 
@@ -58,7 +58,7 @@ loop feeds the estimate back into the data, so a 1e-9 rad change of the
 start pose changes the run's J_follow by up to a factor of several.  A floor
 of 1e-3 damps the weak directions by at least 1e-3 of the strongest one, so
 1e-12 m of noise moves a single 10-trial fit by ~1e-11 instead of ~1e-8, and
-replicas of a closed-loop run agree to a few % instead of tens of % (SPEC
+replicas of a closed-loop run agree to a few % instead of tens of % (the scenario
 "Sensitivity of a run to round-off"; numbers at the config field).  It
 mitigates, it does not remove: the warm-started chain still amplifies, by
 about 10x less.  The floor changes the path of the iterations, not the
@@ -147,7 +147,7 @@ def clean_points(points, valid):
 
 
 def init_buffer(scan: Scan, L: int) -> Buffer:
-    """Buffer of length ``L`` (static) filled with the scan repeated (SPEC:
+    """Buffer of length ``L`` (static) filled with the scan repeated (the scenario:
     5 points x 20).  If L is not a multiple of the beam count, the oldest
     copy is truncated; the last n rows are the scan in beam order."""
     pts, ok = clean_points(scan.points, scan.valid)
@@ -388,7 +388,7 @@ def rbfn_cost_history(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, 
 
 
 def rbfn_initial(scan: Scan, cfg: EstimatorConfig) -> RBFNParams:
-    """SPEC initial estimate: a = 0, eps = eps_init, centres at the xy of the
+    """The scenario's initial estimate: a = 0, eps = eps_init, centres at the xy of the
     first scan's points (n_rbf of them, evenly picked if n_beams != n_rbf);
     an invalid point is replaced by the mean of the valid ones (0 if none)."""
     pts, ok = clean_points(scan.points, scan.valid)
@@ -410,7 +410,7 @@ def rbfn_reseed(params: RBFNParams, buffer: Buffer, scan: Scan, cfg: EstimatorCo
       (a saddle), since the LM step is symmetric in them.  Its weight is added
       to that twin, so the surface does not change.
 
-    A re-seeded unit becomes the SPEC initial unit on the newest scan (a_i = 0,
+    A re-seeded unit becomes the scenario's initial unit on the newest scan (a_i = 0,
     eps_init, centre at that scan's point i).  The fitted surface changes by at
     most |a_i| RBF_DEAD_TOL on the data."""
     pts, ok = clean_points(buffer.points, buffer.valid)
@@ -438,7 +438,7 @@ def _fit(kind: str, params, buffer: Buffer, scan: Scan, cfg: EstimatorConfig, mu
     params = rbfn_reseed(params, buffer, scan, cfg)
     if not cfg.rbfn_restart:
         return rbfn_fit(params, buffer, cfg, mu=mu, fixed_iter=fixed_iter)
-    # Warm start and cold start (SPEC initial estimate on the newest scan); keep
+    # Warm start and cold start (the scenario's initial estimate on the newest scan); keep
     # the lower cost.  Two loops one after the other: on CPU measured faster
     # than vmapping the pair (batched LAPACK calls and a select-driven loop).
     warm = rbfn_fit(params, buffer, cfg, mu=mu, fixed_iter=fixed_iter)
@@ -472,7 +472,7 @@ def _update(kind: str, state: EstimatorState, scan: Scan, cfg: EstimatorConfig, 
 @functools.partial(jax.jit, static_argnames=("kind", "cfg", "fixed_iter"))
 def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig(), params=None, mu=None,
                    fixed_iter: bool = False) -> EstimatorState:
-    """State at t = 0 (SPEC): buffer = the first scan repeated, and the t = 0
+    """State at t = 0 (docs/scenario.md): buffer = the first scan repeated, and the t = 0
     update from the initial estimate (quadratic: the exact fit; RBFN: up to
     ``cfg.max_iter`` LM trials from a = 0, eps = eps_init, centres at the scan
     points).  ``params`` is required for ``"ground_truth"`` (e.g. the true
@@ -592,7 +592,7 @@ class PathScans(NamedTuple):
 def path_scans(spline, frame, ys, cfg: ExperimentConfig = ExperimentConfig()) -> PathScans:
     """Kinematic (no MPC) scan sequence along the ideal path: for each ys[k]
     [m] the task frame is put on the target pose at (cfg.task.x_ref, ys[k])
-    by IK (from the SPEC seed for the first, warm-started from the previous
+    by IK (from the scenario's seed configuration for the first, warm-started from the previous
     solution afterwards, so it stays on the seed's branch) and scanned."""
     xr = cfg.task.x_ref
 

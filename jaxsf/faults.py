@@ -1,4 +1,4 @@
-"""Sensor faults injected into the closed loop (issue 9).
+"""Sensor faults injected into the closed loop.
 
 A run's faults are a *traced* pytree :class:`FaultParams` (an optional last
 field ``faults`` of :class:`jaxsf.simulation.RunParams`), so one compiled

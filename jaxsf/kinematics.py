@@ -1,4 +1,4 @@
-"""UR10 kinematics from the standard DH table of SPEC "Robot".
+"""UR10 kinematics from the standard DH table of docs/scenario.md, "Robot".
 
 All functions are pure, unbatched and differentiable; batch with ``jax.vmap``.
 Robot and tool configurations are static (hashable dataclasses); only ``q``,

@@ -33,7 +33,7 @@ at most h = 2e-3 rad for |qd| <= 1 rad/s.
         + c(q, qd)  (textbook computed torque; one dynamics pass per substep
         instead of two),
 
-ID the MJX inverse dynamics, then clips tau to +-torque_limits (SPEC: 330,
+ID the MJX inverse dynamics, then clips tau to +-torque_limits (docs/scenario.md: 330,
 330, 150, 56, 56, 56 N m) and applies it through the motors.  kp [1/s^2]
 and kd [1/s] are per joint; scaled by the joint inertia they are torque
 gains, so one natural frequency fits every joint.  With the "reference"

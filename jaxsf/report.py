@@ -136,9 +136,7 @@ def fig4(height, path_xy: np.ndarray, path: str, title: str = "") -> None:
     ``height(x, y)`` takes arrays of surface-frame coordinates [m] of one
     shape and returns s(x, y) [m] of that shape: it is called twice (the
     121 x 201 grid and the path), not once per point, because on an
-    accelerator every call is a dispatch and a device-to-host copy (on one
-    H200 in session 7 the per-point form sat in a 24 s gap between the runs'
-    end and the command's; how much of it was this loop is not measured).
+    accelerator every call is a dispatch and a device-to-host copy.
     """
     plt = _plt()
     xs = np.linspace(0.2, 1.4, 121)

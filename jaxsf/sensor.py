@@ -1,4 +1,4 @@
-"""The line laser: exact beam/surface intersection (SPEC "Frames", laser).
+"""The line laser: exact beam/surface intersection (docs/scenario.md, "Frames", laser).
 
 Each beam i starts at o_i (world) and points along the task +z axis d.  In
 the surface frame the hit is the smallest t in [0, range] with

@@ -1,4 +1,4 @@
-"""The closed loop (SPEC "Closed loop") as a ``lax.scan`` over control steps.
+"""The closed loop (docs/scenario.md, "Closed loop") as a ``lax.scan`` over control steps.
 
 Each 10 ms step: scan the true surface with the laser, update the estimate
 (rolling buffer + fit), solve the MPC warm-started from the shifted previous
@@ -143,7 +143,7 @@ def _faulty_scan(static: LoopStatic, run: RunParams, x, key, k):
 
 
 def loop_init(static: LoopStatic, run: RunParams) -> LoopState:
-    """Start state (SPEC): at rest on the true surface by IK, the buffer filled
+    """Start state (docs/scenario.md): at rest on the true surface by IK, the buffer filled
     with the first scan repeated, the first estimate, a cold MPC start."""
     runtime.require_x64()
     cfg = static.cfg
@@ -282,7 +282,7 @@ def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizo
 
 
 class RunSummary(NamedTuple):
-    """Per-run metrics of SPEC "What is measured per run"."""
+    """Per-run metrics of docs/scenario.md, "What is measured per run"."""
 
     J: jnp.ndarray  # () closed-loop objective, sum over all steps of dt [e^T W e + lam u^T u]
     J_follow: jnp.ndarray  # () the same sum over the steps k >= follow_step (t_k >= follow_start)

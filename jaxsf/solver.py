@@ -34,7 +34,7 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   is unchanged) and mu is raised x10 (at most to mu_cold);
 * termination: IPOPT's scaled KKT error E_0 (stationarity with the costates
   as dynamics multipliers, complementarity) below ``tol`` on the objective
-  scaled by ``obj_scale`` (SPEC "Convergence").  The primal infeasibility is
+  scaled by ``obj_scale`` (docs/scenario.md, "Convergence").  The primal infeasibility is
   zero by construction.
 
 A solve returns ``(solution, status, stats)``; everything has fixed shape,

@@ -1,4 +1,4 @@
-"""Ground-truth surfaces: the uniform bicubic B-spline of SPEC "Surfaces".
+"""Ground-truth surfaces: the uniform bicubic B-spline of docs/scenario.md, "Surfaces".
 
     s(x, y) = sum_i sum_j C[i, j] B((x - X0 - i h)/h) B((y - Y0 - j h)/h)
 
@@ -63,7 +63,7 @@ def coefficients(seed: int, cfg: SurfaceConfig = SurfaceConfig()) -> np.ndarray:
 
 
 def make_bspline(seed_or_coef, cfg: SurfaceConfig = SurfaceConfig()) -> BSpline:
-    """A :class:`BSpline` from a seed (SPEC recipe) or from a coefficient array."""
+    """A :class:`BSpline` from a seed (docs/scenario.md, "Surfaces") or from a coefficient array."""
     if isinstance(seed_or_coef, (int, np.integer)) and not isinstance(seed_or_coef, bool):
         coef = coefficients(seed_or_coef, cfg)
     else:

@@ -193,9 +193,9 @@ def build_runs(group: Group, cfg: ExperimentConfig, n_pad_to: int | None = None,
         raise ValueError("build_runs needs the scene's seeds for an mjx_ray sensor")
     mixed = group.static.kind == models_mod.MIXED
     # Built eagerly on the CPU and moved to the default device once: on a GPU
-    # the hundreds of small eager ops per run each compiled and ran as their
-    # own kernel (6.3 s of a 270-run H100 sweep, session 12), and this way
-    # every backend runs on the same surfaces to the bit.
+    # the hundreds of small eager ops per run would each compile and run as
+    # their own kernel, and this way every backend runs on the same surfaces
+    # to the bit.
     with on_host():
         frame = surface_frame(cfg.surface)
         runs = [sim.make_run(make_bspline(k.seed, cfg.surface), frame, cfg, k.horizon, seed=k.seed,
@@ -572,8 +572,7 @@ def sweep_tasks(sweep: SweepConfig, strategy: str, n_steps: int = 600, mixed: bo
     truth, RBFN), + 0.5 ms per step for the RBFN's estimator, with N the
     run's own (active) horizon: a padded run costs about what its active
     horizon does, since the solver iterations follow the active problem.
-    These are the CPU's per-step times in relative terms, roughly (within
-    0.5-0.76x of the worker logs of docs/results/cpu_sweep_v5).
+    These are the CPU's per-step times in relative terms, roughly.
     Deterministic.
     """
     groups = [sweep.models] if mixed else [(m,) for m in sweep.models]
@@ -606,10 +605,9 @@ def pick_task(remaining: Dict[str, float], now: float, others_free: Sequence[flo
     search would exceed ``max_search`` assignments, the longest task (list
     scheduling, longest first).
 
-    Why: with 5 tasks on 2 workers, longest-first put the N = 50, N = 30
-    and N <= 5 buckets on one worker (307 s against 272 s, fresh-clone
-    sweep of session 8) where {50, 40} and {10-20, 30, <= 5} split evenly.
-    Deterministic.
+    Why: with 5 tasks on 2 workers, longest-first puts the N = 50, N = 30
+    and N <= 5 buckets on one worker where {50, 40} and {10-20, 30, <= 5}
+    split evenly.  Deterministic.
     """
     import itertools
 
@@ -647,11 +645,9 @@ def default_mixed(n_models: int = 3) -> bool:
     """Whether the sweep mixes its ``n_models`` models in one program per
     horizon set: yes when there are several, on every backend.  On a CPU
     (run by run) only each run's own model executes and a third of the
-    programs compile (2-core x86_64: 384.4 -> 286.7 s cold, with the
-    elemental emitter).  On a GPU (vmapped) every model's estimator and
+    programs compile.  On a GPU (vmapped) every model's estimator and
     surface run for every run and are selected, yet one 270-run program
-    beats three 90-run ones (one NVIDIA H200, cold: 82.9 s against 142.5 s;
-    docs/results/h200_session7)."""
+    beats three 90-run ones."""
     return n_models > 1
 
 
@@ -811,9 +807,8 @@ def summarize_on_host(logs, follow_step: int) -> sim.RunSummary:
 
     Returns a RunSummary of numpy arrays with a leading run axis.  On a GPU
     the logs are already on the host; summarising them run by run there
-    dispatched ~10 eager device ops per run with their transfers (4.3 s of
-    a 270-run sweep on one H100, session 12), on the CPU in one call it is
-    one small program.
+    would dispatch ~10 eager device ops per run with their transfers; on
+    the CPU in one call it is one small program.
     """
     with on_host():
         return jax.tree.map(np.asarray, _summarize_batch(logs, follow_step))

@@ -80,7 +80,7 @@ def target_pose(spline: BSpline, frame: SurfaceFrame, xy):
 
 
 def start_state(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig = ExperimentConfig()):
-    """Start state x0 (12,) at rest on the target pose (SPEC "Closed loop"),
+    """Start state x0 (12,) at rest on the target pose (docs/scenario.md, "Closed loop"),
     by IK from the seed configuration, and the IK residual."""
     T = target_pose(spline, frame, jnp.asarray(cfg.sim.start_xy))
     res = kinematics.inverse_kinematics(T, jnp.asarray(cfg.robot.q_seed), cfg.robot, cfg.tool)

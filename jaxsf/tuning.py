@@ -1,6 +1,6 @@
 """Gradient-based tuning of the MPC weights and the estimator's mu through the closed loop.
 
-The objective is SPEC's J (Table I weights, true task errors, summed over the
+The objective is the scenario's J (Table I weights, true task errors, summed over the
 run) as a function of the *MPC's own* cost weights w_1..w_5, lambda and the
 estimator's regularisation mu, all log-parametrised (:class:`TuneParams`),
 so every value stays positive and Adam's steps are relative changes.
@@ -40,7 +40,7 @@ from jaxsf import surfaces, tasks
 from jaxsf.config import MODEL_KINDS, ExperimentConfig, TaskConfig
 from jaxsf.tasks import N_TASKS
 
-TRAIN_SEEDS = tuple(range(100, 110))  # SPEC: tuning trains on 100..109
+TRAIN_SEEDS = tuple(range(100, 110))  # docs/scenario.md: tuning trains on 100..109
 EVAL_SEEDS = tuple(range(10))  # ... and reports on 0..9
 FORMAT = "jaxsf.tuned_weights"
 VERSION = 1
@@ -61,7 +61,7 @@ def estimator_mu(cfg: ExperimentConfig, kind: str) -> float:
 
 
 def initial_params(cfg: ExperimentConfig, kind: str) -> TuneParams:
-    """theta of the configuration (Table I weights and SPEC mu by default)."""
+    """theta of the configuration (Table I weights and the scenario's mu by default)."""
     f = lambda v: jnp.log(jnp.asarray(v, dtype=jnp.float64))  # noqa: E731
     return TuneParams(f(cfg.task.weights), f(cfg.task.lam), f(estimator_mu(cfg, kind)))
 

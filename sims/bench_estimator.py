@@ -1,4 +1,4 @@
-"""Per-step estimator time (SPEC "What is measured": estimator compute time).
+"""Per-step estimator time (docs/scenario.md, "What is measured": estimator compute time).
 
 ``python -m sims.bench_estimator [--seed S] [--steps K]`` prints, for each
 model, the median and 95th percentile of the wall time of one jitted

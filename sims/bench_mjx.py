@@ -1,4 +1,4 @@
-"""Cost of the MJX plants and the mjx.ray laser on this machine (issue 6).
+"""Cost of the MJX plants and the mjx.ray laser on this machine.
 
     python -m sims.bench_mjx [--runs 10] [--steps 100] [--horizon 10] [--skip-loop] [--skip-micro]
 

@@ -11,7 +11,7 @@
    run, that same OCP (same state, same estimate, same warm start) is timed
    again (``--repeats`` calls, ``block_until_ready``, fastest kept; the jit
    is warmed up before any timing), and FATROP (tol 1e-9 on the 1e4-scaled
-   objective, SPEC "Convergence") solves it warm-started from *its own*
+   objective, docs/scenario.md, "Convergence") solves it warm-started from *its own*
    shifted solution of the previous step (FATROP first solves step k - 1,
    untimed, from the JAX warm start of that step).  FATROP's time is the
    wall time of the CasADi call (its own fastest of ``--repeats``).
@@ -212,7 +212,7 @@ def main(argv=None):
     ap.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
     ap.add_argument("--models", nargs="+", default=list(MODEL_KINDS), choices=list(MODEL_KINDS))
     ap.add_argument("--steps", type=int, default=100, help="timed steps per trajectory")
-    ap.add_argument("--loop-steps", type=int, default=None, help="closed-loop length (default: SPEC 600)")
+    ap.add_argument("--loop-steps", type=int, default=None, help="closed-loop length (default: the scenario 600)")
     ap.add_argument("--seed", type=int, default=0, help="surface seed")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rt-budgets", type=int, nargs="*", default=[3, 5, 10])

@@ -100,5 +100,5 @@ def stack(records: List[StepRecord], field: str):
 
 
 def closed_loop_cost(records: List[StepRecord]) -> float:
-    """The run's J (SPEC "What is measured per run") over the recorded steps."""
+    """The run's J (docs/scenario.md, "What is measured per run") over the recorded steps."""
     return float(sum(float(r.log.cost) for r in records))

@@ -3,11 +3,11 @@
 ``python -m sims.fatrop_sweep [--seeds S ...] [--models M ...] [--horizons N ...]
 [--steps K] [--out DIR] [--compare RESULTS_JSON] [--no-progress]``
 
-Each (seed, model, horizon) run is the SPEC closed loop of
+Each (seed, model, horizon) run is the closed loop of docs/scenario.md of
 :mod:`jaxsf.simulation` with one difference: the OCP of every control step is
 solved by FATROP through :mod:`jaxsf.reference.casadi_ocp` (tol
 ``cfg.mpc.tol`` = 1e-9 on the objective scaled by ``cfg.mpc.obj_scale`` =
-1e4, SPEC "Convergence"; at most 500 iterations; non-jit CasADi SX), not by
+1e4, docs/scenario.md, "Convergence"; at most 500 iterations; non-jit CasADi SX), not by
 :func:`jaxsf.solver.solve`.  Scan, estimator, OCP data, safe input, plant and
 cost are jaxsf's own: :func:`jaxsf.simulation.loop_prepare` and
 :func:`jaxsf.simulation.loop_finish`, the parts of the closed loop's step
@@ -27,7 +27,7 @@ is never applied.)
 
 Per run (one JSON, plus the step log as NPZ, under ``DIR/runs/`` through
 :class:`jaxsf.sweep.RunStore`; atomic; a rerun skips finished runs): every
-field of :func:`jaxsf.sweep.run_record` (J is the SPEC metric against the
+field of :func:`jaxsf.sweep.run_record` (J is the scenario's metric against the
 true surface; ``status_counts`` uses jaxsf's codes: converged, max_iter =
 FATROP stopped at its iteration limit, nonfinite = any other FATROP failure;
 ``fallbacks`` = steps that applied the shifted plan; ``max_kkt`` = FATROP's
@@ -380,7 +380,7 @@ def _parse(argv):
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="surface seeds (default 0..9)")
     p.add_argument("--models", nargs="+", default=list(MODEL_KINDS), choices=list(MODEL_KINDS))
     p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS), help=f"default {list(HORIZONS)}")
-    p.add_argument("--steps", type=int, default=None, help="control steps per run (default: SPEC 600)")
+    p.add_argument("--steps", type=int, default=None, help="control steps per run (default: the scenario 600)")
     p.add_argument("--out", default="results_fatrop", help="output folder (default: results_fatrop)")
     p.add_argument("--compare", default=None, help="a JAX sweep's results.json to compare with run by run")
     p.add_argument("--no-progress", action="store_true")

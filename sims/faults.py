@@ -1,4 +1,4 @@
-"""Fault-injection report (issue 9): ``python -m sims.faults [--out DIR] [--seeds ...] [--steps K]``.
+"""Fault-injection report: ``python -m sims.faults [--out DIR] [--seeds ...] [--steps K]``.
 
 For each sensor fault type and severity (jaxsf.faults), runs the closed loop
 on the given surfaces (default seeds 0..9) with one model and horizon
@@ -14,9 +14,9 @@ on the given surfaces (default seeds 0..9) with one model and horizon
 
 All runs of one estimator configuration are one vmapped batch of one
 compiled program (fault severities are traced).  ``--estimator plain gated``
-(default) compares the SPEC estimator with the outlier gate
+(default) compares the scenario's estimator with the outlier gate
 (EstimatorConfig.outlier_gate); each costs one compilation.  J is summed over
-the K steps run (default 600, the SPEC's 6 s), so compare rows at equal K.
+the K steps run (default 600, the scenario's 6 s), so compare rows at equal K.
 """
 from __future__ import annotations
 

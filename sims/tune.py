@@ -1,5 +1,5 @@
 """Tune the MPC weights (w_1..w_5, lambda) and the estimator's mu by gradient descent
-through the closed loop (issue 7), then compare with Table I on held-out surfaces.
+through the closed loop, then compare with Table I on held-out surfaces.
 
     python -m sims.tune [--model rbfn] [--horizon 20] [--iters K] [--steps 600]
                         [--seeds 100 ... 109] [--eval-seeds 0 ... 9] [--eval-steps 600]
@@ -9,7 +9,7 @@ Writes DIR/tuned_weights.json (see :func:`jaxsf.tuning.load_weights`),
 DIR/tuning_curve.png (training J per Adam iteration) and DIR/tuning_log.json
 (the full history), and prints J of the tuned and the Table I weights on the
 held-out surfaces (per surface and mean).  Training uses seeds 100..109 and
-evaluation 0..9 by default (SPEC).  ``--steps`` shortens the training runs
+evaluation 0..9 by default (docs/scenario.md).  ``--steps`` shortens the training runs
 (the evaluation always runs ``--eval-steps``, default the full 600).
 """
 from __future__ import annotations

@@ -2,9 +2,9 @@
 
 Two programs of the same loop (batched and alone, one jit and three, one
 device and two) round differently, and the loop amplifies the difference as
-it amplifies any perturbation of its start.  A SPEC replica (start q_0 +
-d_r, |d_r| ~ 1e-9 rad; docs/scenario.md, "Sensitivity of a run to
-round-off") is such a perturbation, six orders larger than round-off, so
+it amplifies any perturbation of its start.  A replica (start q_0 + d_r,
+|d_r| ~ 1e-9 rad; docs/scenario.md, "Sensitivity of a run to round-off")
+is such a perturbation, six orders larger than round-off, so
 while the loop is still linear in its perturbations (the replicas within
 SATURATED of the run) the other program must stay at least as close to the
 run as the farthest replica.  Once the replicas have drifted by SATURATED

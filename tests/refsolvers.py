@@ -1,5 +1,5 @@
 """The reference solvers the tests compare jaxsf against: CasADi with its
-FATROP and IPOPT plugins (SPEC "Convergence" names FATROP as the paper's
+FATROP and IPOPT plugins (docs/scenario.md, "Convergence" names FATROP as the paper's
 solver, and the JAX solver is checked against IPOPT).
 
 :func:`require_casadi` is called at module level by the test files that need

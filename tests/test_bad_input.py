@@ -1,4 +1,4 @@
-"""Bad configuration and bad files (issue 9).
+"""Bad configuration and bad files.
 
 Random garbage into every configuration dataclass and every file loader:
 the answer is a ValueError naming what is wrong (configurations), or a
@@ -291,7 +291,7 @@ def test_load_weights_names_the_bad_field_and_its_range(tmp_path, field, value, 
 
 # ---------------------------------------------------------------- SIGKILL and resume
 
-SWEEP_ARGS = ["--models", "ground_truth", "--seeds", "0", "1", "--horizons", "1", "--duration", "0.3",
+SWEEP_ARGS = ["--models", "ground_truth", "--seeds", "0", "1", "--horizons", "1", "--duration", "0.3", "--follow-start", "0.1",
               "--chunk", "5", "--no-progress"]
 
 
@@ -348,7 +348,7 @@ def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
     """``--workers 2``: SIGKILL the sweep once a worker has checkpointed; both
     workers exit with it (none keeps writing into the folder), and the rerun
     finishes with the records of an uninterrupted sweep."""
-    args = ["--models", "ground_truth", "--seeds", "0", "--horizons", "1", "2", "--duration", "0.3",
+    args = ["--models", "ground_truth", "--seeds", "0", "--horizons", "1", "2", "--duration", "0.3", "--follow-start", "0.1",
             "--chunk", "5", "--no-progress", "--workers", "2", "--strategy", "group"]
 
     def sweep(out):

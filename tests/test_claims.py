@@ -234,7 +234,7 @@ def test_replica_records_and_step_times(logged_sweep):
 def test_a_replica_starts_from_q0_plus_its_offset():
     """loop_init with q0_offset d: the start joint angles are those without
     it plus d (to the rounding of the sum, 1 ulp of q), at rest; d_r is
-    SPEC's draw and replica 0 has none."""
+    the scenario's draw and replica 0 has none."""
     cfg = jaxsf.default_config()
     sp, fr = make_bspline(2, cfg.surface), surface_frame(cfg.surface)
     d = replica_offset(2, 3)
@@ -248,3 +248,15 @@ def test_a_replica_starts_from_q0_plus_its_offset():
     assert np.all(np.abs(d) > 1e-12) and not np.asarray(s.x[6:]).any()
     x0, _ = jax.jit(lambda: tasks.start_state(sp, fr, cfg))()
     np.testing.assert_array_equal(np.asarray(s0.x), np.asarray(x0))
+
+
+def test_markdown_table_has_one_row_per_claim_and_the_horizon_lists():
+    def ratio(m, n, s, r):
+        return (0.8 if m == "rbfn" else 1.0) * (1.0 + s) / n
+
+    rows = claims.judge(_records(ratio, horizons=(1, 15, 50)))
+    md = claims.markdown(rows).splitlines()
+    assert len(md) == 2 + len(rows)
+    c1 = [line for line in md if line.startswith("| 1.") and "| J |" in line][0]
+    assert c1.split("|")[3].strip() == "HOLDS" and c1.split("|")[4].strip() == "1,15,50"
+    assert all(line.count("|") == 7 for line in md)

@@ -37,7 +37,7 @@ def loops():
 @pytest.mark.parametrize("model", ["quadratic", "rbfn", "ground_truth"])
 def test_stepped_loop_follows_the_jitted_loop(loops, model):
     """50 steps: the stepped loop (three separately compiled parts) against
-    the jitted loop, within the drift that two SPEC replicas of the jitted
+    the jitted loop, within the drift that two replicas (docs/scenario.md) of the jitted
     loop show (tests/drift.py), in the states, for every model.  Where the
     loop does not amplify (quadratic, ground truth) also x to 1e-9 and J to
     1e-9 relative over all 50 steps.  The inputs are not compared: the OCP

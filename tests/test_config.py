@@ -1,4 +1,4 @@
-"""Configuration: SPEC defaults and validation (issue 2)."""
+"""Configuration: the scenario's defaults and validation."""
 import dataclasses
 import math
 import re

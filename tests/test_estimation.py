@@ -1,4 +1,4 @@
-"""Estimator (eq. 6, SPEC "Estimator"): buffer, quadratic and RBFN fits."""
+"""Estimator (eq. 6, docs/scenario.md, "Estimator"): buffer, quadratic and RBFN fits."""
 import dataclasses
 
 import jax

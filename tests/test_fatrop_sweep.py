@@ -28,7 +28,7 @@ KEY = RunKey(0, "ground_truth", 5)
 STEPS = 20
 
 # Tolerances.  Both solvers stop at KKT 1e-9 on the 1e4-scaled objective,
-# but the OCP is nearly flat in u (lambda = 1e-9; SPEC "Conditioning"):
+# but the OCP is nearly flat in u (lambda = 1e-9; docs/scenario.md, "Conditioning"):
 # converged solutions agree in objective to ~1e-8 relative yet differ in u_0
 # by up to a few 1e-3 rad/s^2 (measured on this run: 3.6e-3 at steps 8-13,
 # where the orientation errors are largest).  So inputs are not compared.  An
@@ -81,7 +81,7 @@ def test_fatrop_loop_follows_jax_loop(cfg, jax_log, store_dir):
     J_jax = float(np.sum(jax_log.cost))
     assert abs(rec["J"] - J_jax) <= TOL_J_REL * J_jax, (rec["J"], J_jax)
     assert rec["J"] == pytest.approx(float(np.sum(log.cost)), rel=1e-12)
-    # limits (SPEC "What is measured per run")
+    # limits (docs/scenario.md, "What is measured per run")
     assert rec["max_abs_u"] <= cfg.robot.u_max and rec["max_abs_qd"] <= cfg.robot.qd_max
     assert rec["n_steps"] == STEPS and rec["fatrop_ms_median"] > 0 and rec["wall_s"] > 0
 

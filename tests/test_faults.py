@@ -1,4 +1,4 @@
-"""Sensor faults (issue 9): injection, the estimator's reaction, and the closed loop under faults.
+"""Sensor faults: injection, the estimator's reaction, and the closed loop under faults.
 
 The closed-loop tests share two compiled programs (module fixtures): the
 RBFN loop at N = 5, vmapped over a batch that holds one run per fault type
@@ -326,7 +326,7 @@ def test_poisoned_runs_leave_the_batch_bit_identical(faulty):
 @pytest.mark.slow
 def test_zero_faults_equal_the_fault_free_program():
     """faults = no_faults() (the injected program) gives the same closed loop
-    as faults = None (the unchanged SPEC program), 20 ground-truth steps."""
+    as faults = None (the unchanged program), 20 ground-truth steps."""
     static = sim.LoopStatic("ground_truth", 2, CFG)
     f = jax.jit(lambda r: sim.closed_loop(static, r, 20)[1])
     a = f(_run(2)._replace(horizon=jnp.asarray(2)))

@@ -16,7 +16,7 @@ import pytest
 from sims.figures import MAX_WORKERS, FigurePool, figure_workers
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SWEEP = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.1", "--no-progress"]
+SWEEP = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.1", "--follow-start", "0.05", "--no-progress"]
 PNGS = ["fig4.png", "fig5.png", "fig6.png", "trace_quadratic_N02_s0.png"]
 
 

@@ -1,4 +1,4 @@
-"""UR10 kinematics against the DH table, finite differences, C MuJoCo and MJX (issue 2)."""
+"""UR10 kinematics against the DH table, finite differences, C MuJoCo and MJX."""
 import math
 
 import jax
@@ -14,7 +14,7 @@ from jaxsf import mjx_scene
 from jaxsf.config import RobotConfig, ToolConfig
 
 ROBOT, TOOL = RobotConfig(), ToolConfig()
-# The DH table of SPEC "Robot", typed in again (not read from jaxsf).
+# The DH table of docs/scenario.md, "Robot", typed in again (not read from jaxsf).
 DH = [(0.1273, 0.0, math.pi / 2), (0.0, -0.612, 0.0), (0.0, -0.5723, 0.0),
       (0.163941, 0.0, math.pi / 2), (0.1157, 0.0, -math.pi / 2), (0.0922, 0.0, 0.0)]
 

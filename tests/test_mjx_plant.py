@@ -1,4 +1,4 @@
-"""MJX plants and the mjx.ray laser (issue 6).
+"""MJX plants and the mjx.ray laser.
 
 Fast tests drive the plants open loop (no MPC compile); the closed-loop ones
 (each compiles the MPC for a plant, minutes on a shared CPU) are marked slow.
@@ -126,7 +126,7 @@ def test_dynamic_plant_stiff_unlimited_tracks_reference(x0):
 
 def test_dynamic_plant_default_gains_and_torque_limits(x0):
     """Default gains: the 1e-3 rad offset decays below 1e-5 rad within 0.5 s
-    and the torques stay within the SPEC limits; a shoulder limit below its
+    and the torques stay within the scenario's limits; a shoulder limit below its
     gravity load clips at every substep (peak = limit) and the arm falls."""
     U = bang_bang(100, 2)
     x0s, ps0 = _dynamic_starts(x0, 1e-3)
@@ -145,9 +145,9 @@ def test_dynamic_plant_default_gains_and_torque_limits(x0):
 # The tests above compare the plants with MJX's own M(q) and bias forces, so
 # qdd = u would hold for any inertia.  Here the model itself is checked.
 
-SPEC_MASSES = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)  # kg, SPEC "Robot"
+SPEC_MASSES = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)  # kg, docs/scenario.md, "Robot"
 SPEC_DH = dict(d=(0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922), a=(0.0, -0.612, -0.5723, 0.0, 0.0, 0.0),
-               alpha=(np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0))  # SPEC "Robot", standard DH
+               alpha=(np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0))  # docs/scenario.md, "Robot", standard DH
 GRAVITY = 9.81  # m/s^2 along -z of the world (the base frame)
 
 
@@ -162,10 +162,10 @@ def _rot_z(a):
 
 
 def _newton_euler(q, qd, qdd):
-    """Joint torques (6,) of the SPEC DH chain by the recursive Newton-Euler
+    """Joint torques (6,) of the DH chain of docs/scenario.md by the recursive Newton-Euler
     algorithm (world-frame vectors, gravity as a base acceleration of +g z).
     Link i is the inertial model jaxsf.mjx_scene documents: a solid cylinder
-    of the SPEC mass, radius LINK_RADIUS, on the segment from joint i's axis
+    of the scenario's mass, radius LINK_RADIUS, on the segment from joint i's axis
     point to joint i+1's, (a_i, 0, d_i) in the frame rotated by q_i about
     the previous frame's z (standard DH: Rz(q) Tz(d) Tx(a) Rx(alpha))."""
     r = mjx_scene.LINK_RADIUS
@@ -275,7 +275,7 @@ def test_mjx_mass_matrix_and_bias_agree_with_c_mujoco(x0):
 
 def test_mjx_dynamics_agree_with_newton_euler_on_spec_masses(x0):
     """The MJX plant model's M(q), c(q, qd) and inverse dynamics equal the
-    recursive Newton-Euler of the SPEC DH table and link masses (the
+    recursive Newton-Euler of the scenario DH table and link masses (the
     cylinder inertias of jaxsf.mjx_scene), to TOL_NE; the shoulder's gravity
     torque at the start pose is tens of N m, so the check is not vacuous."""
     q, qd, qdd = _dynamics_states(x0)
@@ -382,7 +382,7 @@ def _closed_loop(plant, cfg, n=100, sensor_name="exact", sensor_param=None, hori
 @pytest.mark.slow
 def test_closed_loop_mjx_ideal_follows_double_integrator():
     """100 closed-loop steps (ground truth, N = 2, lambda = 1e-4: well-conditioned,
-    SPEC "Conditioning"): every step of the MJX run is the ZOH step plus the
+    docs/scenario.md, "Conditioning"): every step of the MJX run is the ZOH step plus the
     Euler lead dt^2 u / (2 n_sub); J within 1 % of the double integrator's."""
     cfg = CFG.replace(task=TaskConfig(lam=1e-4))
     _, ld = _closed_loop("double_integrator", cfg)

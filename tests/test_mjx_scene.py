@@ -1,4 +1,4 @@
-"""The generated MuJoCo scene: surface meshes, frames, several surfaces, ray groups (issue 2)."""
+"""The generated MuJoCo scene: surface meshes, frames, several surfaces, ray groups."""
 import jax.numpy as jnp
 import mujoco
 import numpy as np

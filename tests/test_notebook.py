@@ -1,4 +1,4 @@
-"""The exploration notebook (issue 8): committed without outputs, parameters
+"""The exploration notebook: committed without outputs, parameters
 in the first code cell, every code cell explained by a markdown cell, and it
 executes headless top to bottom with its small parameters.
 

@@ -1,5 +1,5 @@
-"""sims.profile_gpu's trace aggregation (the GPU profile figures of issue 5's
-note come from it): exact sums on a synthetic Chrome trace, and a real
+"""sims.profile_gpu's trace aggregation (the GPU profile figures come from
+it): exact sums on a synthetic Chrome trace, and a real
 jax.profiler trace of this jax version parsed without error, its host
 events found."""
 import gzip

@@ -113,7 +113,7 @@ def test_fatrop_ipopt_agree(setup, kind, N, frame_name):
     for r in (rf, ri):
         _check_solution(r, x0, N)
     assert abs(rf["obj"] - ri["obj"]) <= 1e-8 * abs(ri["obj"])
-    # the objective the solver reports is the SPEC cost of its trajectory
+    # the objective the solver reports is the scenario's cost of its trajectory
     ocp = ref.get_solver(kind, N, ref._shape_of(kind, params), "ipopt")
     assert abs(ocp.objective(ri["x"], ri["u"], ri["P"]) - ri["obj"]) < 1e-15
     # start at rest: the acceleration limits are active on the first stages

@@ -1,4 +1,4 @@
-"""The render script (issue 8): ``python -m sims.render`` produces a real
+"""The render script: ``python -m sims.render`` produces a real
 animation of a closed-loop run, or skips with a clear message where no GL
 backend exists.
 

@@ -1,4 +1,4 @@
-"""The exact line laser: geometry, validity, frames, MuJoCo/MJX rays, noise (issue 2)."""
+"""The exact line laser: geometry, validity, frames, MuJoCo/MJX rays, noise."""
 import functools
 
 import jax

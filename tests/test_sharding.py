@@ -47,7 +47,7 @@ def test_sharded_sweep_equals_one_device(tmp_path, n_dev, one_device):
     running its own share run by run) against one device.  Ground truth and
     quadratic: J and J_follow to 1e-9 relative.  RBFN: the split is another
     compilation, whose round-off the estimator amplifies, so its J must lie
-    within the spread of two SPEC replicas of the same run (start q_0 + d_r,
+    within the spread of two replicas (docs/scenario.md) of the same run (start q_0 + d_r,
     |d_r| ~ 1e-9 rad) around the one-device run: |J_split - J_one| <=
     max_r |J_r - J_one|.  Solver statuses and limits equal exactly."""
     one = one_device

@@ -1,7 +1,7 @@
 """The JAX interior-point SQP (jaxsf.solver) against IPOPT, on real OCPs.
 
 Instances (horizon N = 20, solved in one jit(vmap(solve)) batch per model;
-the "full" set of issue 4's acceptance, 3 x 40 = 120 OCPs, is marked slow, a
+the "full" set, 3 x 40 = 120 OCPs, is marked slow, a
 "small" set of 3 x 9 runs by default; see SETS):
 
 * ground truth: 20 states of the closed loop on surface 0 (the acceleration
@@ -16,7 +16,7 @@ the "full" set of issue 4's acceptance, 3 x 40 = 120 OCPs, is marked slow, a
   and v_ref = 2 m/s (velocity bounds active at the optimum);
 * per model some with lambda = 1e-4 (well conditioned: inputs comparable).
 
-Checked, at the SPEC tolerance (1e-9 on the 1e4-scaled objective):
+Checked, at the scenario's tolerance (1e-9 on the 1e4-scaled objective):
 objective within 1e-6 relative of IPOPT's at tol 1e-10 or below it; KKT
 residuals, scaled as IPOPT scales them and computed by the *reference's*
 independent CasADi derivatives from the JAX primal-dual point, below 1e-9,
@@ -55,8 +55,8 @@ FRAME = surfaces.surface_frame(CFG.surface)
 TASK = tasks.task_params(CFG.task)
 TASK_WC = TASK._replace(lam=jnp.asarray(1e-4))  # the well-conditioned variant
 TASK_FAST = TASK._replace(v_ref=jnp.asarray(2.0))  # demands more speed than the joints have
-TOL_OBJ = 1e-6  # relative, against IPOPT at tol 1e-10 (issue 4 acceptance)
-TOL_KKT = 1e-9  # SPEC "Convergence"
+TOL_OBJ = 1e-6  # relative, against IPOPT at tol 1e-10
+TOL_KKT = 1e-9  # docs/scenario.md, "Convergence"
 # What a scaled-KKT tolerance of 1e-9 buys in the objective, absolute: 10 tol
 # on the 1e4-scaled cost.  Only near-zero-cost OCPs reach it: "full" loop
 # step 126 (J = 5.6e-8) stops 1.7e-13 (GT) .. 4.8e-13 (RBFN) above IPOPT,
@@ -103,7 +103,7 @@ def _random_state(rng, q_centre):
 
 @pytest.fixture(scope="module")
 def loop():
-    """The ground-truth closed loop of surface 0 at N = 20 (SPEC defaults)."""
+    """The ground-truth closed loop of surface 0 at N = 20 (the scenario's defaults)."""
     spline = surfaces.make_bspline(0)
     sl = SteppedLoop(LoopStatic("ground_truth", N, CFG), make_run(spline, FRAME, CFG, N))
     recs = sl.run_steps(N_LOOP, warmup=False)
@@ -111,7 +111,7 @@ def loop():
 
 
 # Instance sets: (loop states, random states, velocity-pushed loop states, lambda = 1e-4 loop states)
-# per model.  "full" (issue 4 acceptance, 3 x 36 = 108 OCPs) is slow: IPOPT at tol 1e-10 and the
+# per model.  "full" (3 x 36 = 108 OCPs) is slow: IPOPT at tol 1e-10 and the
 # batches take minutes on a shared 2-core CPU; "small" (3 x 9) runs by default.
 SETS = {"small": (np.array([0, 40, 95, 150]), 2, (30, 120), (60,)),  # 9 per model
         "full": (LOOP_STEPS, 12, (20, 45, 70, 130), (5, 60, 150, 190))}  # 40 per model
@@ -232,7 +232,7 @@ def _check_objective(inst, s, kind, idx):
         x0 = np.asarray(inst["data"].x0[i])
         xt = np.vstack([x0, X])
         j_jax = float(s["stats"].objective[i])
-        # the solver's reported objective is the SPEC cost of its trajectory (independent CasADi code)
+        # the solver's reported objective is the scenario's cost of its trajectory (independent CasADi code)
         assert abs(ocp_ip.objective(xt, U, r["P"]) - j_jax) <= 1e-10 * j_jax
         assert j_jax <= r["obj"] * (1.0 + TOL_OBJ) + OBJ_FLOOR, (inst["label"][i], j_jax, r["obj"])
         # feasible: the box limits hold exactly (interior-point iterates are strictly inside)

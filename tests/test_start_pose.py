@@ -1,4 +1,4 @@
-"""The start state of SPEC "Closed loop" and the regular IK branch along the path (issue 2)."""
+"""The start state of docs/scenario.md, "Closed loop" and the regular IK branch along the path."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -72,6 +72,6 @@ def test_branch_stays_regular_along_path(frame_name):
     assert np.all(np.abs(qs) <= 2 * np.pi)
     assert smin.min() > 0.2, smin.min()
     if frame_name == "identity":
-        # SPEC: "smallest singular value of the pose Jacobian about 0.28"
+        # docs/scenario.md: "smallest singular value of the pose Jacobian about 0.28"
         assert 0.2 < smin.min() < 0.4
         np.testing.assert_allclose(qs[0], np.asarray(start(sp, frame)[0][:6]), rtol=0, atol=1e-9)

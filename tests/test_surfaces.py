@@ -1,4 +1,4 @@
-"""Ground-truth B-spline surfaces (issue 2)."""
+"""Ground-truth B-spline surfaces."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,7 +20,7 @@ third_x = jax.jit(jax.grad(lambda sp, x, y: S.bspline_hessian(sp, x, y)[0, 0], a
 
 
 def np_basis(t):
-    """SPEC's B(t), in numpy, independently of jaxsf."""
+    """The scenario's B(t), in numpy, independently of jaxsf."""
     at = np.abs(t)
     return np.where(at < 1, 2 / 3 - t**2 + at**3 / 2, np.where(at < 2, (2 - np.minimum(at, 2)) ** 3 / 6, 0.0))
 

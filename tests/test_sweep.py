@@ -62,7 +62,7 @@ def test_batched_sweep_equals_single_runs(model):
     the batched dots and reductions of the RBFN fit and of the solve
     otherwise than the unbatched ones, ~1e-15 relative), and the loop
     amplifies that as it amplifies a perturbation of its start, so the batch
-    must stay within the drift of two SPEC replicas of the run alone
+    must stay within the drift of two replicas (docs/scenario.md) of the run alone
     (tests/drift.py), in the states (the inputs move along the OCP's flat
     directions, docs/scenario.md, "Conditioning").  For the ground truth and
     the quadratic, which do not amplify, also x to 1e-9 and J to 1e-9
@@ -258,7 +258,7 @@ def test_cli_workers_equal_one_process_and_resume(tmp_path):
     import subprocess
     import sys
 
-    args = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.2",
+    args = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.2", "--follow-start", "0.1",
             "--no-progress", "--strategy", "group", "--chunk", "10"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

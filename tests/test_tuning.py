@@ -1,4 +1,4 @@
-"""Gradient-based tuning (issue 7): implicit MPC derivatives, the closed-loop
+"""Gradient-based tuning: implicit MPC derivatives, the closed-loop
 gradient against finite differences, Adam, and the tuned-weights JSON.
 
 The closed-loop finite-difference checks compile the reverse-mode closed
@@ -120,7 +120,7 @@ def test_implicit_values_and_constants():
 def _fd_check(kind, n_steps=30, horizon=5, h=1e-3, tol=1e-12, lam=None):
     """Central differences in the log-parameters, step h, vs jax.grad of J.
 
-    The MPC is converged to ``tol`` = 1e-12 (SPEC: 1e-9) on the 1e4-scaled
+    The MPC is converged to ``tol`` = 1e-12 (docs/scenario.md: 1e-9) on the 1e4-scaled
     cost: at 1e-9 the solver's stopping noise in J (~1e-13 absolute) is of the
     size of h times the smallest gradient entries (log w_2: 2e-9), measured
     1.1e-3 relative there against 1.3e-6 at 1e-12.  h = 1e-3 keeps the

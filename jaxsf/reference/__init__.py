@@ -1,7 +1,7 @@
-"""Independent reference implementation of the MPC OCP (SPEC eq. 19) in CasADi.
+"""Independent reference implementation of the MPC OCP (eq. 19) in CasADi.
 
 Nothing here imports the JAX task/kinematics code: the kinematics, surface
-models and task errors are re-derived from ``shared/SPEC.md`` in CasADi SX so
+models and task errors are re-derived from ``docs/scenario.md`` in CasADi SX so
 that :mod:`jaxsf.tasks` and the JAX solver can be checked against it.
 """
 from jaxsf.reference.casadi_ocp import (  # noqa: F401

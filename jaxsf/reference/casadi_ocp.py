@@ -1,11 +1,11 @@
-"""The MPC OCP of SPEC eq. 19 built in CasADi and solved with FATROP or IPOPT.
+"""The MPC OCP of eq. 19 built in CasADi and solved with FATROP or IPOPT.
 
 This is the *independent reference* for :mod:`jaxsf.tasks` and the JAX SQP
 solver.  It does not import the JAX kinematics, models or task code: the UR10
 standard-DH forward kinematics, the task-frame offset, the three surface
 models (quadratic, RBFN, bicubic B-spline with its piecewise basis written
 with ``if_else``), the surface-frame transform and the task errors e_1..e_5
-are all re-derived from ``shared/SPEC.md`` in CasADi SX.
+are all re-derived from ``docs/scenario.md`` in CasADi SX.
 
 The NLP (one per model kind, horizon, surface-parameter shape, solver and
 solver settings; compiled once and cached, see :func:`get_solver`)::
@@ -22,7 +22,7 @@ B = [[dt^2/2 I], [dt I]].  Everything that changes between closed-loop steps
 or surfaces is an NLP *parameter* (surface-model parameters, surface frame,
 weights, x_ref, v_ref, lam), so one compiled solver serves a whole sweep of a
 model kind and horizon.  The objective passed to the solver is multiplied by
-``obj_scale`` (1e4, SPEC "Convergence"); reported objectives are unscaled.
+``obj_scale`` (1e4, docs/scenario.md, "Convergence"); reported objectives are unscaled.
 Multipliers (``lam_g``, ``lam_x``) are those of the *scaled* problem.
 
 Solvers
@@ -43,7 +43,7 @@ bounds, and the default gradient-based NLP scaling.
 
 FATROP widens every finite bound by 1e-8 max(1, |b|) internally (there is
 no option to turn that off), so the bounds handed to it are tightened by that
-amount: the box it enforces is the SPEC box to rounding (see
+amount: the box it enforces is the scenario's box to rounding (see
 ``ReferenceOCP.solver_bounds``).  IPOPT runs with ``bound_relax_factor = 0``.
 
 By default the whole NLP is one SX graph (``expand = True``), evaluated by
@@ -83,7 +83,7 @@ FATROP_BOUND_RELAX = 1e-8  # FATROP's fixed internal bound relaxation (see Refer
 
 
 # ---------------------------------------------------------------------------
-# Kinematics (SPEC "Robot", standard DH), CasADi SX
+# Kinematics (docs/scenario.md, "Robot", standard DH), CasADi SX
 # ---------------------------------------------------------------------------
 
 def _dh_sx(theta, d, a, alpha):
@@ -187,7 +187,7 @@ def _height_sx(kind: str, shape, ps, x, y):
 
 
 # ---------------------------------------------------------------------------
-# Task errors (SPEC "Task"), CasADi SX
+# Task errors (docs/scenario.md, "Task"), CasADi SX
 # ---------------------------------------------------------------------------
 
 # Non-surface parameter block appended after the surface parameters:
@@ -276,7 +276,7 @@ def task_errors_ref(x, kind: str, surf_params, frame=None, task=None,
 
     ``surf_params``: the jaxsf NamedTuple (QuadraticParams / RBFNParams /
     BSpline, jax or numpy arrays); ``frame``: SurfaceFrame or (R, t) or None
-    (identity); ``task``: TaskConfig or TaskParams or None (SPEC defaults).
+    (identity); ``task``: TaskConfig or TaskParams or None (the scenario's defaults).
     """
     shape = _shape_of(kind, surf_params)
     fn = _error_function(kind, shape, robot, tool)
@@ -472,7 +472,7 @@ class ReferenceOCP:
         return wv[self._ix], wv[self._iu]
 
     def bounds(self, x0):
-        """The SPEC box (x0 fixed)."""
+        """The scenario's box (x0 fixed)."""
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[self._ix[0]] = x0
         ubw[self._ix[0]] = x0
@@ -482,7 +482,7 @@ class ReferenceOCP:
         """Bounds handed to the solver.  FATROP widens every (non-fixed) bound
         b by FATROP_BOUND_RELAX * max(1, |b|) internally and has no option to
         turn that off; the bounds it receives are tightened by the same amount
-        so that the box it actually enforces is the SPEC box."""
+        so that the box it actually enforces is the scenario's box."""
         lbw, ubw = self.bounds(x0)
         if self.solver == "fatrop" and FATROP_BOUND_RELAX > 0:
             free = lbw < ubw
@@ -595,7 +595,7 @@ def solve(x0, kind: str, surf_params, frame=None, horizon: int = 20, solver: str
           max_iter: int = 500, obj_scale: float = OBJ_SCALE, dt: float = 0.01,
           robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolConfig(), jit: bool = False,
           warm_duals: bool = False, options: Optional[dict] = None) -> Dict[str, Any]:
-    """Solve the SPEC eq. 19 OCP once with FATROP or IPOPT.
+    """Solve the eq. 19 OCP once with FATROP or IPOPT.
 
     Args:
       x0: measured state (12,) = (q, qd).
