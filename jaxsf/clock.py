@@ -34,7 +34,7 @@ def _stamp(tree) -> jnp.ndarray:
     return io_callback(_now, jax.ShapeDtypeStruct((), jnp.float64), dep)
 
 
-def _after(t, tree):
+def after(t, tree):
     """``tree`` with ``0 * t`` added to its floating-point leaves."""
     z = 0.0 * t
 
@@ -45,9 +45,18 @@ def _after(t, tree):
     return jax.tree.map(tie, tree)
 
 
-def timed(fn, *args):
-    """(fn(*args), wall seconds of fn between two host clock reads)."""
+def timed(fn, *args, tie_in=None, tie_out=None):
+    """(fn(*args), wall seconds of fn between two host clock reads).
+
+    ``tie_in(args, t) -> args`` and ``tie_out(out, t) -> out`` attach the
+    clock reads to the stage (default: every floating-point leaf, see
+    :func:`after`).  A stage whose inputs feed a large loop (the MPC solve)
+    ties one leaf its whole computation depends on instead: adding even an
+    exact zero to every input of the solver's loop made XLA:CPU run it about
+    100x slower."""
+    tie_in = tie_in or (lambda a, t: after(t, a))
+    tie_out = tie_out or (lambda o, t: after(t, o))
     t0 = _stamp(args)
-    out = fn(*_after(t0, args))
+    out = fn(*tie_in(args, t0))
     t1 = _stamp(out)
-    return _after(t1, out), t1 - t0
+    return tie_out(out, t1), t1 - t0

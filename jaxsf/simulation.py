@@ -217,7 +217,13 @@ def loop_solve(static: LoopStatic, data, warm: solver.Solution):
         def mpc(data, warm):
             return solver.solve(st, cfg.mpc, data, warm)
 
-        (sol, status, stats), t = clock.timed(mpc, data, warm) if static.timed else (mpc(data, warm), jnp.nan)
+        if not static.timed:
+            return (*mpc(data, warm), jnp.float64(jnp.nan))
+        # The solve starts from x0 (every iterate is its rollout) and the loop
+        # goes on from the solution's inputs: those two carry the clock reads.
+        (sol, status, stats), t = clock.timed(
+            mpc, data, warm, tie_in=lambda a, t: (a[0]._replace(x0=clock.after(t, a[0].x0)), a[1]),
+            tie_out=lambda o, t: (o[0]._replace(U=clock.after(t, o[0].U)), *o[1:]))
         return sol, status, stats, jnp.asarray(t, jnp.float64)
 
 
