@@ -22,7 +22,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import jaxsf
 from jaxsf import config as C
 from jaxsf import faults as F
 from jaxsf import report

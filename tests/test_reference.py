@@ -16,7 +16,6 @@ ca = require_casadi("fatrop", "ipopt")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-import jaxsf  # noqa: E402,F401  (enables float64)
 from jaxsf import surfaces, tasks  # noqa: E402
 from jaxsf.config import ExperimentConfig, SurfaceConfig  # noqa: E402
 from jaxsf.models import QuadraticParams, RBFNParams  # noqa: E402
