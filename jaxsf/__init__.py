@@ -9,11 +9,11 @@ The public API, stage by stage:
 
 * configuration: :class:`ExperimentConfig` and its sections, :class:`SweepConfig`,
   :func:`default_config`, :func:`default_sweep`;
-* one closed loop: :mod:`jaxsf.simulation` (``LoopStatic``, ``make_run``,
+* one closed loop: :mod:`jaxsf.loop.closed_loop` (``LoopStatic``, ``make_run``,
   ``closed_loop``, ``summarize``);
-* the sweep: :func:`jaxsf.sweep.run_sweep`;
-* the claims: :func:`jaxsf.claims.judge`, :func:`jaxsf.claims.table`;
-* the solver: :func:`jaxsf.solver.solve`.
+* the sweep: :func:`jaxsf.sweep.execute.run_sweep`;
+* the claims: :func:`jaxsf.report.claims.judge`, :func:`jaxsf.report.claims.table`;
+* the solver: :func:`jaxsf.mpc.solver.solve`.
 """
 from jaxsf import runtime
 from jaxsf.config import (

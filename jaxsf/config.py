@@ -199,7 +199,7 @@ class MPCConfig:
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
     # Linear solver of the barrier QP: "riccati" (the recursion as lax.scan
     # over the stages; CPUs) or "fused" (the same recursion as one
-    # Pallas/Triton kernel per problem, jaxsf.riccati_kernel; NVIDIA GPUs;
+    # Pallas/Triton kernel per problem, jaxsf.mpc.fused; NVIDIA GPUs;
     # elsewhere it runs in Pallas' interpreter, for checking).  Same step up
     # to round-off.
     kkt_solver: str = "riccati"
@@ -246,11 +246,11 @@ class EstimatorConfig:
     centre_margin: float = 0.15  # m, centres stay within the buffer's xy box grown by this
     # RBFN: also run the LM from the scenario's initial estimate placed on the newest
     # scan and keep the lower cost (escapes local minima the warm start gets
-    # trapped in as the buffer moves); see jaxsf.estimation.
+    # trapped in as the buffer moves); see jaxsf.sensing.estimator.
     rbfn_restart: bool = True
     # RBFN: floor of the LM damping scale, relative to the largest diagonal
     # entry of J^T J: every variable is damped by at least
-    # lam * lm_scale_floor * max_j (J^T J)_jj (jaxsf.estimation._scale).
+    # lam * lm_scale_floor * max_j (J^T J)_jj (jaxsf.sensing.estimator._scale).
     # Default 1e-12 (pure Marquardt scaling): a Gaussian with a small weight a_i
     # has small eps_i and c_i columns, is barely damped in those units, and
     # takes O(1) scaled steps driven by a gradient of round-off size; with
@@ -264,7 +264,7 @@ class EstimatorConfig:
     # the minimiser of eq. 6 is unchanged: only the path to it, and so the
     # 10-trial estimate, changes.
     lm_scale_floor: float = 1e-12
-    # Outlier gate (jaxsf.estimation.gate_scan): a new point whose residual
+    # Outlier gate (jaxsf.sensing.estimator.gate_scan): a new point whose residual
     # against the current estimate exceeds max(gate_k * robust scale,
     # gate_floor) is not entered into the buffer, unless every point of its
     # scan disagrees (then the surface moved).  Off by default: eq. 6 as docs/scenario.md has it.

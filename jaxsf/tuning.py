@@ -7,11 +7,11 @@ so every value stays positive and Adam's steps are relative changes.
 
     J(theta) = sum_k dt [e_true(x_{k+1})^T W_I e_true(x_{k+1}) + lam_I u_k^T u_k]
 
-``jax.grad`` goes through the whole closed loop (:mod:`jaxsf.simulation` with
+``jax.grad`` goes through the whole closed loop (:mod:`jaxsf.loop.closed_loop` with
 ``LoopStatic.differentiable``): the laser (fixed Newton iterations) and the
 estimator (the RBFN's 10 LM trials in a fori_loop, the quadratic's QR) are
 differentiated as they run; the MPC by the implicit function theorem at its
-solution (:mod:`jaxsf.implicit`), never through its iterations; the warm start
+solution (:mod:`jaxsf.mpc.implicit`), never through its iterations; the warm start
 carries no gradient; each step is rematerialised in the backward pass
 (``jax.checkpoint``), so memory is O(steps x loop state).
 
@@ -21,7 +21,7 @@ the tuner moves the *ratios*.
 
 Tuned values are stored as plain JSON (:func:`save_weights`) and read back
 validated (:func:`load_weights`); :func:`tuned_run` puts them into a run's
-:class:`~jaxsf.simulation.RunParams` for the sweep (the MPC's task and the
+:class:`~jaxsf.loop.closed_loop.RunParams` for the sweep (the MPC's task and the
 estimator's mu live there; ``cfg.task`` stays Table I, the evaluation weights).
 """
 from __future__ import annotations
@@ -35,10 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsf import simulation as sim
-from jaxsf import surfaces, tasks
-from jaxsf.config import MODEL_KINDS, ExperimentConfig, TaskConfig
-from jaxsf.tasks import N_TASKS
+from jaxsf.config import ExperimentConfig, MODEL_KINDS, TaskConfig
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mpc import tasks
+from jaxsf.mpc.tasks import N_TASKS
+from jaxsf.surface import spline as surfaces
 
 TRAIN_SEEDS = tuple(range(100, 110))  # docs/scenario.md: tuning trains on 100..109
 EVAL_SEEDS = tuple(range(10))  # ... and reports on 0..9
@@ -318,7 +319,7 @@ def evaluate(static: sim.LoopStatic, seeds: Sequence[int], thetas: Sequence[Tune
     """J per seed (len(thetas), len(seeds)) of full closed loops (the fast,
     non-differentiable path) with the MPC tuned by each theta, against the
     true surfaces with Table I weights (``static.cfg.task`` must be Table I:
-    that is the evaluation J of :mod:`jaxsf.simulation`)."""
+    that is the evaluation J of :mod:`jaxsf.loop.closed_loop`)."""
     n = static.cfg.sim.n_steps if n_steps is None else n_steps
     static = static._replace(differentiable=False)
     runs = make_runs(seeds, static.cfg, static.horizon)

@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsf import estimation as E
-from jaxsf import surfaces
 from jaxsf.config import ExperimentConfig
+from jaxsf.sensing import estimator as E
+from jaxsf.surface import spline as surfaces
 
 
 def time_model(kind: str, scans, ec, repeats: int = 3):

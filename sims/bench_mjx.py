@@ -19,10 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsf import mjx_plant, mjx_sensor, plants, sensor, tasks
-from jaxsf import simulation as sim
-from jaxsf import surfaces as S
 from jaxsf.config import default_config
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mjx import plant as mjx_plant, sensor as mjx_sensor
+from jaxsf.mpc import tasks
+from jaxsf.robot import plants
+from jaxsf.sensing import laser as sensor
+from jaxsf.surface import spline as S
 
 PLANTS = ("double_integrator", "mjx_ideal", "mjx_dynamic")
 

@@ -6,7 +6,7 @@
 1. **Latency table.**  For every model and horizon the JAX closed loop
    (surface ``--seed``, ``S`` steps) is stepped with
    :class:`sims.closed_loop_states.SteppedLoop`, whose MPC solve is one
-   jitted single-instance :func:`jaxsf.solver.solve` call, warm-started from
+   jitted single-instance :func:`jaxsf.mpc.solver.solve` call, warm-started from
    the shifted previous JAX solution.  At ``K`` steps spread evenly over the
    run, that same OCP (same state, same estimate, same warm start) is timed
    again (``--repeats`` calls, ``block_until_ready``, fastest kept; the jit
@@ -46,9 +46,10 @@ import time
 import jax
 import numpy as np
 
-from jaxsf import solver, surfaces
-from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig
-from jaxsf.simulation import LoopStatic, make_run
+from jaxsf.config import ExperimentConfig, HORIZONS, MODEL_KINDS
+from jaxsf.loop.closed_loop import LoopStatic, make_run
+from jaxsf.mpc import solver
+from jaxsf.surface import spline as surfaces
 from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack
 from sims.common import add_solver_options, apply_solver_options
 

@@ -1,6 +1,6 @@
 """The closed loop stepped from Python, with the MPC solve as its own jitted call.
 
-:func:`jaxsf.simulation.loop_step` runs a step's three parts in one program,
+:func:`jaxsf.loop.closed_loop.loop_step` runs a step's three parts in one program,
 so the solve inside it cannot be timed from Python, and every step's OCP is
 lost.  :class:`SteppedLoop` jits the same three parts apart:
 
@@ -22,9 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsf import simulation, solver
-from jaxsf.ocp import OCPData
-from jaxsf.simulation import LoopState, LoopStatic, RunParams, StepLog
+from jaxsf.loop import closed_loop as simulation
+from jaxsf.loop.closed_loop import LoopState, LoopStatic, RunParams, StepLog
+from jaxsf.mpc import solver
+from jaxsf.mpc.ocp import OCPData
 
 
 class StepRecord(NamedTuple):
@@ -46,7 +47,7 @@ class StepRecord(NamedTuple):
 
 
 class SteppedLoop:
-    """A closed loop of ``static`` and ``run`` (see :mod:`jaxsf.simulation`)
+    """A closed loop of ``static`` and ``run`` (see :mod:`jaxsf.loop.closed_loop`)
     driven step by step; ``solve_fn`` (default: jit of ``solver.solve`` for
     ``static``) may be shared between loops of the same static structure."""
 

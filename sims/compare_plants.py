@@ -24,8 +24,8 @@ def _runs(path):
 
 
 def main(argv=None):
-    from jaxsf import report
     from jaxsf.config import RobotConfig
+    from jaxsf.report import tables as report
 
     p = argparse.ArgumentParser(prog="python -m sims.compare_plants", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

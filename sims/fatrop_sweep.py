@@ -4,13 +4,13 @@
 [--steps K] [--out DIR] [--compare RESULTS_JSON] [--no-progress]``
 
 Each (seed, model, horizon) run is the closed loop of docs/scenario.md of
-:mod:`jaxsf.simulation` with one difference: the OCP of every control step is
+:mod:`jaxsf.loop.closed_loop` with one difference: the OCP of every control step is
 solved by FATROP through :mod:`jaxsf.reference.casadi_ocp` (tol
 ``cfg.mpc.tol`` = 1e-9 on the objective scaled by ``cfg.mpc.obj_scale`` =
 1e4, docs/scenario.md, "Convergence"; at most 500 iterations; non-jit CasADi SX), not by
-:func:`jaxsf.solver.solve`.  Scan, estimator, OCP data, safe input, plant and
-cost are jaxsf's own: :func:`jaxsf.simulation.loop_prepare` and
-:func:`jaxsf.simulation.loop_finish`, the parts of the closed loop's step
+:func:`jaxsf.mpc.solver.solve`.  Scan, estimator, OCP data, safe input, plant and
+cost are jaxsf's own: :func:`jaxsf.loop.closed_loop.loop_prepare` and
+:func:`jaxsf.loop.closed_loop.loop_finish`, the parts of the closed loop's step
 around its solve, are called around the FATROP solve, jitted with the run's
 arrays as arguments so one compilation serves every seed of a (model,
 horizon).
@@ -19,15 +19,15 @@ Warm start: FATROP's own previous plan shifted by
 :func:`jaxsf.reference.casadi_ocp.shift_warm` (primal only; step 0 starts
 from zero input).  A failed solve (FATROP ``success`` False, whatever the
 reason, including its iteration limit) applies the *shifted previous plan's*
-u_0 -- the fallback of :func:`jaxsf.solver.safe_input`, clipped to the limits
+u_0 -- the fallback of :func:`jaxsf.mpc.solver.safe_input`, clipped to the limits
 like every applied input -- and that shifted plan stays the plan, exactly as
 jaxsf's loop does for a failed solve.  (Unlike jaxsf's feasible-path
 iterates, an unconverged FATROP iterate need not satisfy the dynamics, so it
 is never applied.)
 
 Per run (one JSON, plus the step log as NPZ, under ``DIR/runs/`` through
-:class:`jaxsf.sweep.RunStore`; atomic; a rerun skips finished runs): every
-field of :func:`jaxsf.sweep.run_record` (J is the scenario's metric against the
+:class:`jaxsf.sweep.execute.RunStore`; atomic; a rerun skips finished runs): every
+field of :func:`jaxsf.sweep.execute.run_record` (J is the scenario's metric against the
 true surface; ``status_counts`` uses jaxsf's codes: converged, max_iter =
 FATROP stopped at its iteration limit, nonfinite = any other FATROP failure;
 ``fallbacks`` = steps that applied the shifted plan; ``max_kkt`` = FATROP's
@@ -56,17 +56,17 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
 import jax
 import numpy as np
 
-from jaxsf import simulation as sim
-from jaxsf import solver
-from jaxsf.config import HORIZONS, MODEL_KINDS, ExperimentConfig, SweepConfig
-from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
+from jaxsf.config import ExperimentConfig, HORIZONS, MODEL_KINDS, SweepConfig
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mpc import solver
+from jaxsf.sweep.execute import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                          plan, run_record)
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.surface.spline import make_bspline, surface_frame
 from sims import bench_mpc
 
 PLANT = "double_integrator"
 FATROP_MAX_ITER = 500  # casadi_ocp.get_solver's default
-FALLBACK = "shifted previous plan u_0 (jaxsf.solver.safe_input fallback, clipped to the limits)"
+FALLBACK = "shifted previous plan u_0 (jaxsf.mpc.solver.safe_input fallback, clipped to the limits)"
 
 
 # --------------------------------------------------------------------------
@@ -137,7 +137,7 @@ class LoopResult(NamedTuple):
 
 def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Optional[int] = None,
                        on_step: Optional[Callable[[int, Dict], None]] = None) -> LoopResult:
-    """Run the closed loop of ``static`` / ``run`` (see :mod:`jaxsf.simulation`;
+    """Run the closed loop of ``static`` / ``run`` (see :mod:`jaxsf.loop.closed_loop`;
     double-integrator plant, exact sensor, no faults) for ``n_steps`` control
     steps (default ``static.cfg.sim.n_steps``), each OCP solved by FATROP
     warm-started from its own shifted previous plan (module docstring).
@@ -215,7 +215,7 @@ def fingerprint(cfg: ExperimentConfig, n_steps: int) -> str:
 
 
 def loop_static(key: RunKey, cfg: ExperimentConfig) -> sim.LoopStatic:
-    """The LoopStatic the JAX sweep uses for ``key`` (``jaxsf.sweep.plan``,
+    """The LoopStatic the JAX sweep uses for ``key`` (``jaxsf.sweep.execute.plan``,
     strategy "group": horizon unpadded)."""
     (g,) = plan(SweepConfig(seeds=(key.seed,), models=(key.model,), horizons=(key.horizon,)), cfg, "group")
     return g.static
@@ -223,7 +223,7 @@ def loop_static(key: RunKey, cfg: ExperimentConfig) -> sim.LoopStatic:
 
 def run_one(key: RunKey, cfg: ExperimentConfig, n_steps: int, fp: str, on_step=None):
     """One FATROP run: (record dict, StepLog).  The record is
-    :func:`jaxsf.sweep.run_record` plus the FATROP fields of the module
+    :func:`jaxsf.sweep.execute.run_record` plus the FATROP fields of the module
     docstring (times in ms per step, or s for totals)."""
     static = loop_static(key, cfg)
     run = sim.make_run(make_bspline(key.seed, cfg.surface), surface_frame(cfg.surface), cfg, key.horizon,

@@ -1,6 +1,6 @@
 """Fault-injection report: ``python -m sims.faults [--out DIR] [--seeds ...] [--steps K]``.
 
-For each sensor fault type and severity (jaxsf.faults), runs the closed loop
+For each sensor fault type and severity (jaxsf.loop.faults), runs the closed loop
 on the given surfaces (default seeds 0..9) with one model and horizon
 (default RBFN, N = 20) and writes
 
@@ -35,7 +35,7 @@ def fault_cases(steps: int):
     """[(fault, severity label, FaultConfig)]: two severities of each fault
     type after the fault-free reference.  Positions are on the path (the
     laser line starts at y = -0.70 and moves +y at up to 0.25 m/s)."""
-    from jaxsf.faults import FaultConfig as FC
+    from jaxsf.loop.faults import FaultConfig as FC
 
     d0 = min(20, steps // 4)  # dropout start step
     return [
@@ -66,8 +66,8 @@ def run_cases(cfg, model: str, horizon: int, seeds, steps: int, cases):
     import jax
     import jax.numpy as jnp
 
-    from jaxsf import simulation as sim
-    from jaxsf.surfaces import make_bspline, surface_frame
+    from jaxsf.loop import closed_loop as sim
+    from jaxsf.surface.spline import make_bspline, surface_frame
 
     frame = surface_frame(cfg.surface)
     splines = {s: make_bspline(s, cfg.surface) for s in seeds}
@@ -81,7 +81,8 @@ def run_cases(cfg, model: str, horizon: int, seeds, steps: int, cases):
 
 def table_rows(label, logs, cases, seeds, steps, cfg):
     """CSV rows (dicts) of one estimator configuration."""
-    from jaxsf import estimation, solver
+    from jaxsf.mpc import solver
+    from jaxsf.sensing import estimator as estimation
 
     n = len(seeds)
     J = logs.cost.sum(axis=1).reshape(len(cases), n)
@@ -180,8 +181,8 @@ def main(argv=None):
     runtime.setup()
     args = _parse(sys.argv[1:] if argv is None else argv)
     import jaxsf
-    from jaxsf import report
-    from jaxsf.sweep import atomic_write_bytes
+    from jaxsf.report import tables as report
+    from jaxsf.sweep.execute import atomic_write_bytes
 
     try:
         if args.steps < 1:

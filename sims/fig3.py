@@ -22,8 +22,9 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxsf import estimation as E  # noqa: E402
-from jaxsf import models, surfaces  # noqa: E402
+from jaxsf.sensing import estimator as E  # noqa: E402
+from jaxsf.surface import models  # noqa: E402
+from jaxsf.surface import spline as surfaces
 from jaxsf.config import ExperimentConfig  # noqa: E402
 
 AHEAD = 0.125  # m, longest MPC horizon 0.5 s x 0.25 m/s

@@ -49,14 +49,15 @@ def figure_workers(requested: Optional[int] = None) -> int:
 
 
 def fig4(cfg, key, log, path: str) -> None:
-    """Fig. 4 of run ``key`` (jaxsf.report.fig4): its surface and the task
+    """Fig. 4 of run ``key`` (jaxsf.report.tables.fig4): its surface and the task
     frame's path computed from the logged states ``log.x``."""
     import jax
     import jax.numpy as jnp
 
-    from jaxsf import kinematics, report
-    from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
-    from jaxsf.sweep import on_host
+    from jaxsf.report import tables as report
+    from jaxsf.robot import kinematics
+    from jaxsf.surface.spline import bspline_height, make_bspline, surface_frame
+    from jaxsf.sweep.execute import on_host
 
     # On the CPU and jitted: on a GPU the eager vmapped kinematics were
     # dozens of small device ops, each compiled on its own.
@@ -77,7 +78,7 @@ def sweep_figures(out: str, records, timing, cfg, key, log) -> List[Job]:
     may be None) and, when ``log`` (run ``key``'s StepLog) is not None,
     fig4.png and trace_<key>.png.  Fig. 4 first: the longest (it compiles
     two small functions), so it starts first in a pool."""
-    from jaxsf import report
+    from jaxsf.report import tables as report
 
     jobs = []
     if log is not None:
@@ -93,7 +94,7 @@ def sweep_figures(out: str, records, timing, cfg, key, log) -> List[Job]:
 
 def _warm() -> None:
     """Initializer of a pool process: CPU-only JAX, and the imports the jobs
-    need (matplotlib with Agg, jaxsf.report and what :func:`fig4` uses), paid
+    need (matplotlib with Agg, jaxsf.report.tables and what :func:`fig4` uses), paid
     while the sweep computes.  The process ignores Ctrl-C (the sweep's
     process shuts the pool down; the terminal's SIGINT reaches the whole
     process group), exits when the sweep's process is gone, even SIGKILLed
@@ -127,7 +128,11 @@ def _warm() -> None:
     import matplotlib.pyplot  # noqa: F401
     from mpl_toolkits import mplot3d  # noqa: F401  (Fig. 4's 3-D axes)
 
-    from jaxsf import kinematics, report, runtime, surfaces, sweep  # noqa: F401
+    from jaxsf import runtime  # noqa: F401
+    from jaxsf.report import tables as report
+    from jaxsf.robot import kinematics
+    from jaxsf.surface import spline as surfaces
+    from jaxsf.sweep import execute as sweep
 
     runtime.setup(gpu=False)  # float64, as in the sweep's process
 

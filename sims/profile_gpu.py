@@ -18,8 +18,8 @@ Parts (several may be given; each prints lines tagged with its name):
   the host (launches, loop predicates).  The profiler's own overhead inflates
   the wall time, not the kernel times.  The same events summed by pipeline
   stage (:func:`aggregate_scopes`): the ``jax.named_scope("sf_...")`` labels
-  of jaxsf.simulation's loop step (sensor, estimate, mpc, plant) and, inside
-  the interior-point iteration of jaxsf.solver.solve, ip_qp (QP data and
+  of jaxsf.loop.closed_loop's loop step (sensor, estimate, mpc, plant) and, inside
+  the interior-point iteration of jaxsf.mpc.solver.solve, ip_qp (QP data and
   step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
   events and events per iteration (launches are what a GPU step pays for);
   leaf events only, so a CPU trace's control-flow thunks are not counted
@@ -113,7 +113,7 @@ def hlo_scopes(hlo_text: str, prefix: str = "sf_") -> Dict[str, str]:
     (``jit(f).lower(...).compile().as_text()``).
 
     The stages of a sweep step are labelled with ``jax.named_scope("sf_...")``
-    (jaxsf.simulation.loop_step, jaxsf.solver.solve); a fusion carries the
+    (jaxsf.loop.closed_loop.loop_step, jaxsf.mpc.solver.solve); a fusion carries the
     op_name of its root, so a fusion of ops of two stages counts to one.
     """
     out = {}
@@ -188,14 +188,14 @@ def _median_ms(f, *args, repeats: int = 10) -> float:
 
 
 def fused(batch: int = 270, N: int = 50):
-    """The fused Riccati kernel (jaxsf.riccati_kernel) against riccati_solve:
+    """The fused Riccati kernel (jaxsf.mpc.fused) against riccati_solve:
     largest relative difference of the step on fresh random SPD problems,
     and the median time of a batched call per Triton warp count."""
     import jax
     import jax.numpy as jnp
 
-    from jaxsf import solver
-    from jaxsf.riccati_kernel import riccati_solve_fused
+    from jaxsf.mpc import solver
+    from jaxsf.mpc.fused import riccati_solve_fused
 
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(1), 4)
     Q = jax.random.normal(k1, (batch, N, 12, 12))
@@ -206,7 +206,7 @@ def fused(batch: int = 270, N: int = 50):
     from jaxsf.config import SweepConfig
 
     # The sweep's batch: 30 problems of each of its 9 horizons, padded to N
-    # (as jaxsf.solver pads), swept padded and ragged (n_active).
+    # (as jaxsf.mpc.solver pads), swept padded and ragged (n_active).
     hs = SweepConfig().horizons
     n_act = jnp.asarray([hs[i % len(hs)] for i in range(batch)])
     act = (jnp.arange(N)[None, :] < n_act[:, None])
@@ -241,7 +241,7 @@ def fused(batch: int = 270, N: int = 50):
 
 def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0, seeds=None):
     from jaxsf import config
-    from jaxsf import sweep as sw
+    from jaxsf.sweep import execute as sw
 
     cfg0 = config.default_config()
     cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, **mpc),

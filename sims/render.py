@@ -6,7 +6,7 @@
 
 Runs one closed loop (surface ``S``, model ``M``, horizon ``N``, ``T``
 seconds; default rbfn, N = 10, 2 s), builds the MuJoCo scene of the UR10 and
-the surface mesh (:mod:`jaxsf.mjx_scene`), sets ``qpos`` from the trajectory
+the surface mesh (:mod:`jaxsf.mjx.scene`), sets ``qpos`` from the trajectory
 for every ``1 / (F dt)``-th control step, renders each frame offscreen with
 ``mujoco.Renderer`` and writes
 
@@ -105,8 +105,9 @@ def simulate(seed: int = 0, model: str = "rbfn", horizon: int = 10, duration: fl
     import jax
 
     import jaxsf
-    from jaxsf import simulation as sim
-    from jaxsf import surfaces, tasks
+    from jaxsf.loop import closed_loop as sim
+    from jaxsf.mpc import tasks
+    from jaxsf.surface import spline as surfaces
 
     cfg = jaxsf.default_config() if cfg is None else cfg
     cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration,
@@ -129,7 +130,7 @@ def scene_xml(spline, frame, cfg, resolution: float = 0.02) -> str:
     its support plus a margin, a floor 0.15 m below it and a sky."""
     import xml.etree.ElementTree as ET
 
-    from jaxsf import mjx_scene
+    from jaxsf.mjx import scene as mjx_scene
 
     v, f = mjx_scene.bspline_mesh(spline, (0.2, 1.4), (-1.1, 1.1), resolution)
     mesh = mjx_scene.SurfaceMesh(v, f, frame, "surface")
@@ -158,7 +159,8 @@ def overlays(q, spline, frame, cfg):
     import jax
     import jax.numpy as jnp
 
-    from jaxsf import kinematics, sensor
+    from jaxsf.robot import kinematics
+    from jaxsf.sensing import laser as sensor
 
     def one(qk):
         o, d = kinematics.laser_beams(qk, cfg.robot, cfg.tool)
@@ -204,7 +206,7 @@ def render_frames(q, spline, frame, cfg, width: int = 480, height: int = 360, ca
     GL backend (:func:`select_backend` before ``mujoco`` is imported)."""
     import mujoco
 
-    from jaxsf import mjx_scene
+    from jaxsf.mjx import scene as mjx_scene
 
     model = mjx_scene.load_model(scene_xml(spline, frame, cfg))
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
@@ -248,7 +250,7 @@ def render_trajectory(q, seed: int, out: str, fps: float = 25.0, cfg=None, width
     (gif path, png path, number of frames).  Every ``round(1 / (fps dt))``-th
     step becomes a frame, the last always included."""
     import jaxsf
-    from jaxsf import surfaces
+    from jaxsf.surface import spline as surfaces
     from PIL import Image
 
     cfg = jaxsf.default_config() if cfg is None else cfg

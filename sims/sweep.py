@@ -2,14 +2,14 @@
 
 Writes DIR/results.csv, DIR/results.json, DIR/claims.json, DIR/fig4.png,
 DIR/fig5.png, DIR/fig6.png and DIR/trace_<run>.png, and prints the claims
-table (:mod:`jaxsf.claims`).  Finished runs live under DIR/runs (one JSON +
+table (:mod:`jaxsf.report.claims`).  Finished runs live under DIR/runs (one JSON +
 one NPZ each); an interrupted sweep resumes from its checkpoints when rerun
 with the same command.  ``--replicas K`` adds K perturbed replicas of every
 run and prints their spread.
 
 Execution follows the backend.  CPU: one worker process per core, pinned to
 it (DIR/workers/w<i>.log, .json), one program per horizon bucket holding all
-three models (the model is data, see :mod:`jaxsf.sweep`), runs one after
+three models (the model is data, see :mod:`jaxsf.sweep.execute`), runs one after
 another, so every step's estimator and MPC times are single-instance times
 (claim 5, Fig. 6).  GPU: one process, one vmapped program of all runs, the
 fused Riccati kernel for the QP steps.  The measured times of both are in
@@ -156,7 +156,7 @@ def _machine() -> str:
 
 def _execution(args, sweep):
     """(strategy, lanes, mixed) of the CLI options, "auto"/None resolved for the backend."""
-    from jaxsf.sweep import default_lanes, default_mixed, default_strategy
+    from jaxsf.sweep.execute import default_lanes, default_mixed, default_strategy
 
     return (default_strategy() if args.strategy == "auto" else args.strategy,
             default_lanes() if args.lanes is None else args.lanes,
@@ -180,8 +180,8 @@ def one_sweep(args, cfg, sweep, out):
 
 
 def _one_sweep(args, cfg, sweep, out, figures):
-    from jaxsf import claims, report
-    from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
+    from jaxsf.report import claims, tables as report
+    from jaxsf.sweep.execute import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                              run_sweep, sweep_tasks)
     import jax
 
@@ -264,7 +264,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
 
 
 def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
-    """Run the sweep's tasks (:func:`jaxsf.sweep.sweep_tasks`) in ``n`` worker
+    """Run the sweep's tasks (:func:`jaxsf.sweep.execute.sweep_tasks`) in ``n`` worker
     processes of one XLA CPU device each, wait for them with a progress bar
     over finished runs, and return each worker's summary.
 
@@ -289,7 +289,7 @@ def run_workers(args, out, cfg, sweep, n, progress, plant, sensor):
     from tqdm.auto import tqdm
 
     from jaxsf import runtime
-    from jaxsf.sweep import RunStore, all_keys, config_fingerprint
+    from jaxsf.sweep.execute import RunStore, all_keys, config_fingerprint
 
     store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
     keys = all_keys(sweep)
@@ -367,7 +367,7 @@ def worker_cpus(i: int, n: int, cpus=None):
 
 def _max_rss_mib() -> float:
     """Peak resident memory of this process [MiB] (host memory: what a CPU
-    sweep uses; GPU memory is reported by jaxsf.report.device_memory)."""
+    sweep uses; GPU memory is reported by jaxsf.report.tables.device_memory)."""
     import resource
 
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
@@ -393,13 +393,13 @@ def _exit_with_parent():
 
 def _next_task(claims: str, by_name, n_steps: int, n_workers: int):
     """The task this (free) worker should claim next, or None when every
-    task is taken: :func:`jaxsf.sweep.pick_task` over the unclaimed tasks,
+    task is taken: :func:`jaxsf.sweep.execute.pick_task` over the unclaimed tasks,
     with the other workers predicted free when their claimed tasks end
     (claim time, the claim file's mtime, plus the estimated cost scaled by
     actual/estimated time of the tasks finished so far, ``<name>.done``)."""
     import json
 
-    from jaxsf.sweep import pick_task, task_cost
+    from jaxsf.sweep.execute import pick_task, task_cost
 
     est = {n: task_cost(t, n_steps) for n, t in by_name.items()}
     files = set(os.listdir(claims))
@@ -432,8 +432,8 @@ def worker_main(args) -> int:
     """A worker process: take the task that keeps the predicted makespan
     smallest among those no other worker has taken (:func:`_next_task`),
     run it, repeat (one program at a time)."""
-    from jaxsf import report
-    from jaxsf.sweep import atomic_write_json, run_sweep, sweep_tasks, task_name
+    from jaxsf.report import tables as report
+    from jaxsf.sweep.execute import atomic_write_json, run_sweep, sweep_tasks, task_name
 
     _exit_with_parent()
     spec, out, amp, token = args.worker.split(" ")
@@ -501,7 +501,7 @@ def _cache_dir() -> str:
 
 
 def program_cache_dir():
-    """Folder of the exported (traced) programs (:mod:`jaxsf.export_cache`):
+    """Folder of the exported (traced) programs (:mod:`jaxsf.sweep.programs`):
     ``exported/`` in the compilation cache's folder; None when that cache is
     disabled (JAXSF_JAX_CACHE_DIR empty)."""
     d = _cache_dir()

@@ -27,7 +27,7 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from jaxsf import simulation as sim  # noqa: E402
+from jaxsf.loop import closed_loop as sim  # noqa: E402
 from jaxsf import tuning  # noqa: E402
 from jaxsf.config import MODEL_KINDS, ExperimentConfig  # noqa: E402
 from sims.common import add_solver_options, apply_solver_options  # noqa: E402
@@ -73,7 +73,7 @@ def plot_curve(history, path, title):
 
 
 def _device_peak() -> str:
-    from jaxsf.report import device_memory
+    from jaxsf.report.tables import device_memory
 
     peak = device_memory().get("peak_bytes_in_use")
     return "" if peak is None else f", peak device memory {peak / 2**20:.0f} MiB"

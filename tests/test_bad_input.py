@@ -23,9 +23,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxsf import config as C
-from jaxsf import faults as F
-from jaxsf import report
-from jaxsf import sweep as sw
+from jaxsf.loop import faults as F
+from jaxsf.report import tables as report
+from jaxsf.sweep import execute as sw
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -88,7 +88,7 @@ FLAT = st.one_of(SCALARS, st.lists(SCALARS, max_size=6), st.dictionaries(st.text
 
 def test_good_record_has_the_fields_run_record_writes():
     """GOOD is the base of the record tests below: a valid record with every
-    field jaxsf.sweep.run_record writes, so a bad field is the only fault."""
+    field jaxsf.sweep.execute.run_record writes, so a bad field is the only fault."""
     assert set(GOOD) == {"seed", "model", "horizon", "replica", "fingerprint", *sw.SUMMARY_FIELDS}
     assert sw.validate_record(dict(GOOD)) == GOOD
 

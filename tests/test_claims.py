@@ -12,11 +12,12 @@ import pytest
 from jax.experimental import io_callback
 
 import jaxsf
-from jaxsf import claims, clock, tasks
-from jaxsf import simulation as sim
-from jaxsf import sweep as sw
 from jaxsf.config import replica_offset
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.loop import clock, closed_loop as sim
+from jaxsf.mpc import tasks
+from jaxsf.report import claims
+from jaxsf.surface.spline import make_bspline, surface_frame
+from jaxsf.sweep import execute as sw
 from tests import np_model
 
 SEEDS = tuple(range(10))

@@ -1,5 +1,5 @@
 """sims.closed_loop_states.SteppedLoop, the closed loop stepped from Python,
-against the jitted closed loop it is built from (jaxsf.simulation)."""
+against the jitted closed loop it is built from (jaxsf.loop.closed_loop)."""
 import dataclasses
 
 import jax
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import jaxsf
-from jaxsf import simulation as sim
 from jaxsf.config import replica_offset
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.loop import closed_loop as sim
+from jaxsf.surface.spline import make_bspline, surface_frame
 from sims.closed_loop_states import SteppedLoop, closed_loop_cost, stack
 from tests import drift
 

@@ -9,11 +9,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
-from jaxsf import estimation as E
-from jaxsf import models, surfaces
 from jaxsf.config import ExperimentConfig
-from jaxsf.models import RBFNParams
-from jaxsf.sensor import Scan
+from jaxsf.sensing import estimator as E
+from jaxsf.sensing.laser import Scan
+from jaxsf.surface import models, spline as surfaces
+from jaxsf.surface.models import RBFNParams
 
 CFG = ExperimentConfig()
 EC = CFG.estimator

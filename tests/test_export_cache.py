@@ -1,4 +1,4 @@
-"""jaxsf.export_cache: traced programs on disk give the jitted function's
+"""jaxsf.sweep.programs: traced programs on disk give the jitted function's
 values bit for bit, skip tracing when loaded, and never fail on a bad file."""
 import dataclasses
 import os
@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 import jaxsf
-from jaxsf import export_cache as ec
-from jaxsf import simulation as sim
-from jaxsf import sweep as sw
+from jaxsf.loop import closed_loop as sim
+from jaxsf.sweep import execute as sw, programs as ec
 
 jax.config.update("jax_enable_x64", True)
 

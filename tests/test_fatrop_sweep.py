@@ -1,7 +1,7 @@
 """sims.fatrop_sweep: the closed loop with FATROP as the MPC solver.
 
 * A short FATROP closed loop (ground truth, N = 5, 20 steps, surface 0)
-  follows the JAX closed loop of the same run (jaxsf.simulation.closed_loop)
+  follows the JAX closed loop of the same run (jaxsf.loop.closed_loop.closed_loop)
   in states, task errors and J, to the tolerances justified below;
 * the run store resumes: a second call computes nothing and returns the
   same records.
@@ -17,11 +17,11 @@ require_casadi("fatrop")
 
 import jax  # noqa: E402
 
-from jaxsf import simulation as sim  # noqa: E402
-from jaxsf import solver  # noqa: E402
+from jaxsf.loop import closed_loop as sim  # noqa: E402
+from jaxsf.mpc import solver  # noqa: E402
 from jaxsf.config import ExperimentConfig  # noqa: E402
-from jaxsf.surfaces import make_bspline, surface_frame  # noqa: E402
-from jaxsf.sweep import RunKey, RunStore, config_fingerprint  # noqa: E402
+from jaxsf.surface.spline import make_bspline, surface_frame  # noqa: E402
+from jaxsf.sweep.execute import RunKey, RunStore, config_fingerprint  # noqa: E402
 from sims import fatrop_sweep as fs  # noqa: E402
 
 KEY = RunKey(0, "ground_truth", 5)

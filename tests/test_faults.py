@@ -14,11 +14,10 @@ import numpy as np
 import pytest
 
 import jaxsf
-from jaxsf import estimation as E
-from jaxsf import faults as F
-from jaxsf import sensor, solver, tasks
-from jaxsf import simulation as sim
-from jaxsf.surfaces import bspline_height, make_bspline, surface_frame
+from jaxsf.loop import closed_loop as sim, faults as F
+from jaxsf.mpc import solver, tasks
+from jaxsf.sensing import estimator as E, laser as sensor
+from jaxsf.surface.spline import bspline_height, make_bspline, surface_frame
 
 CFG = jaxsf.default_config()
 FRAME = surface_frame(CFG.surface)
@@ -238,7 +237,7 @@ def test_outlier_gate_rejects_outliers_and_follows_a_step():
     _, h_step0 = E.run_estimator("rbfn", stepped, CFG.estimator)
     n_g = np.asarray(h_step.n_gated)
     assert n_g[40] == 0 and 0 <= int(n_g.sum()) <= 10, n_g
-    from jaxsf import models
+    from jaxsf.surface import models
 
     def fit_err(h):  # at the newest point, last step
         z = h.buffer.points[-1, -1]

@@ -40,7 +40,7 @@ def _records():
 
 
 def _jobs(out):
-    from jaxsf import report
+    from jaxsf.report import tables as report
 
     timing = {"mpc": {"rbfn": {1: {"median_ms": 1.0, "p95_ms": 2.0}, 5: {"median_ms": 3.0, "p95_ms": 4.0}}}}
     return [(report.fig5, (_records(), os.path.join(out, "fig5.png")), {}),
@@ -155,7 +155,7 @@ def test_step_log_pickles():
     to a worker process."""
     import pickle
 
-    from jaxsf.simulation import StepLog
+    from jaxsf.loop.closed_loop import StepLog
 
     log = StepLog(*[np.arange(6.0).reshape(3, 2)] * 12)
     back = pickle.loads(pickle.dumps(log))

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxsf import kinematics as K
-from jaxsf import mjx_scene
 from jaxsf.config import RobotConfig, ToolConfig
+from jaxsf.mjx import scene as mjx_scene
+from jaxsf.robot import kinematics as K
 
 ROBOT, TOOL = RobotConfig(), ToolConfig()
 # The DH table of docs/scenario.md, "Robot", typed in again (not read from jaxsf).

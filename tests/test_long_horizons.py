@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 import jaxsf
-from jaxsf import models, solver, tasks
-from jaxsf import simulation as sim
-from jaxsf.ocp import OCPStatic, make_data
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mpc import solver, tasks
+from jaxsf.mpc.ocp import OCPStatic, make_data
+from jaxsf.surface import models
+from jaxsf.surface.spline import make_bspline, surface_frame
 from tests.refsolvers import require_casadi
 
 require_casadi("ipopt")

@@ -12,11 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsf import kinematics as K
-from jaxsf import mjx_plant, mjx_scene, mjx_sensor, plants, sensor, tasks
-from jaxsf import simulation as sim
-from jaxsf import surfaces as S
 from jaxsf.config import ExperimentConfig, RobotConfig, TaskConfig
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mjx import plant as mjx_plant, scene as mjx_scene, sensor as mjx_sensor
+from jaxsf.mpc import tasks
+from jaxsf.robot import kinematics as K, plants
+from jaxsf.sensing import laser as sensor
+from jaxsf.surface import spline as S
 from tests.test_sensor import FRAME, IDENTITY, chord_bound
 
 CFG = ExperimentConfig()
@@ -67,7 +69,7 @@ def bang_bang(n, seed):
 
 
 def test_registered_lazily():
-    code = ("import sys, jaxsf, jaxsf.simulation; assert 'mujoco.mjx' not in sys.modules; "
+    code = ("import sys, jaxsf, jaxsf.loop.closed_loop; assert 'mujoco.mjx' not in sys.modules; "
             "from jaxsf import plants; plants.get_plant('mjx_ideal'); assert 'mujoco.mjx' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
     assert plants.plant_init("double_integrator", None, jnp.zeros(12)) is None
@@ -164,7 +166,7 @@ def _rot_z(a):
 def _newton_euler(q, qd, qdd):
     """Joint torques (6,) of the DH chain of docs/scenario.md by the recursive Newton-Euler
     algorithm (world-frame vectors, gravity as a base acceleration of +g z).
-    Link i is the inertial model jaxsf.mjx_scene documents: a solid cylinder
+    Link i is the inertial model jaxsf.mjx.scene documents: a solid cylinder
     of the scenario's mass, radius LINK_RADIUS, on the segment from joint i's axis
     point to joint i+1's, (a_i, 0, d_i) in the frame rotated by q_i about
     the previous frame's z (standard DH: Rz(q) Tz(d) Tx(a) Rx(alpha))."""
@@ -276,7 +278,7 @@ def test_mjx_mass_matrix_and_bias_agree_with_c_mujoco(x0):
 def test_mjx_dynamics_agree_with_newton_euler_on_spec_masses(x0):
     """The MJX plant model's M(q), c(q, qd) and inverse dynamics equal the
     recursive Newton-Euler of the scenario DH table and link masses (the
-    cylinder inertias of jaxsf.mjx_scene), to TOL_NE; the shoulder's gravity
+    cylinder inertias of jaxsf.mjx.scene), to TOL_NE; the shoulder's gravity
     torque at the start pose is tens of N m, so the check is not vacuous."""
     q, qd, qdd = _dynamics_states(x0)
     M, bias, _, tau = (np.asarray(v) for v in _mjx_dynamics()(q, qd, qdd))

@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxsf import mjx_scene
-from jaxsf import surfaces as S
+from jaxsf.mjx import scene as mjx_scene
+from jaxsf.surface import spline as S
 
 
 def rot_z(a):

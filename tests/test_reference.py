@@ -1,6 +1,6 @@
 """The independent CasADi reference (jaxsf.reference.casadi_ocp).
 
-* its task errors equal jaxsf.tasks.task_errors (three models, non-identity
+* its task errors equal jaxsf.mpc.tasks.task_errors (three models, non-identity
   surface frame) to 1e-12;
 * FATROP (tol 1e-9) and IPOPT (tol 1e-10), cost scaled by 1e4, agree in
   objective to 1e-8 relative and both report success;
@@ -16,9 +16,10 @@ ca = require_casadi("fatrop", "ipopt")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxsf import surfaces, tasks  # noqa: E402
+from jaxsf.surface import spline as surfaces  # noqa: E402
+from jaxsf.mpc import tasks
 from jaxsf.config import ExperimentConfig, SurfaceConfig  # noqa: E402
-from jaxsf.models import QuadraticParams, RBFNParams  # noqa: E402
+from jaxsf.surface.models import QuadraticParams, RBFNParams  # noqa: E402
 from jaxsf.reference import casadi_ocp as ref  # noqa: E402
 
 
@@ -42,7 +43,7 @@ def _frame(identity=False):
 def _quad_fit(spline, frame, x0):
     """Least-squares quadratic fit of the true surface on a 0.2 m patch around
     the task origin of x0 (surface-frame coordinates)."""
-    from jaxsf import kinematics
+    from jaxsf.robot import kinematics
     p = frame.to_surface_point(kinematics.task_position(jnp.asarray(x0[:6])))
     g = np.linspace(-0.1, 0.1, 9)
     X, Y = np.meshgrid(float(p[0]) + g, float(p[1]) + g)
@@ -53,7 +54,7 @@ def _quad_fit(spline, frame, x0):
 
 
 def _rbfn(frame, x0):
-    from jaxsf import kinematics
+    from jaxsf.robot import kinematics
     p = np.asarray(frame.to_surface_point(kinematics.task_position(jnp.asarray(x0[:6]))))
     c = p[:2] + np.array([[0.0, 0.0], [0.05, 0.03], [-0.04, 0.06], [0.02, -0.05], [-0.03, -0.02]])
     return RBFNParams(jnp.asarray([0.012, -0.008, 0.01, -0.005, 0.007]), jnp.full(5, 10.0), jnp.asarray(c))

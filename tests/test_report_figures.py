@@ -1,7 +1,7 @@
-"""Figures of jaxsf.report: what they evaluate and that they are written."""
+"""Figures of jaxsf.report.tables: what they evaluate and that they are written."""
 import numpy as np
 
-from jaxsf import report
+from jaxsf.report import tables as report
 
 
 def test_fig4_evaluates_the_surface_in_two_vectorised_calls(tmp_path):

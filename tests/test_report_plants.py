@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from jaxsf import report
+from jaxsf.report import tables as report
 from sims import compare_plants
 
 LIMITS = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)

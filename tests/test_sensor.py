@@ -9,10 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxsf import kinematics as K
-from jaxsf import mjx_scene, sensor, tasks
-from jaxsf import surfaces as S
 from jaxsf.config import ExperimentConfig, SurfaceConfig, ToolConfig
+from jaxsf.mjx import scene as mjx_scene
+from jaxsf.mpc import tasks
+from jaxsf.robot import kinematics as K
+from jaxsf.sensing import laser as sensor
+from jaxsf.surface import spline as S
 
 CFG = ExperimentConfig()
 IDENTITY = S.surface_frame(SurfaceConfig())

@@ -1,4 +1,4 @@
-"""The JAX interior-point SQP (jaxsf.solver) against IPOPT, on real OCPs.
+"""The JAX interior-point SQP (jaxsf.mpc.solver) against IPOPT, on real OCPs.
 
 Instances (horizon N = 20, solved in one jit(vmap(solve)) batch per model;
 the "full" set, 3 x 40 = 120 OCPs, is marked slow, a
@@ -9,7 +9,7 @@ the "full" set, 3 x 40 = 120 OCPs, is marked slow, a
   shifted solution as the loop does; 12 random states near the start pose of
   surfaces 1..9 with joints driven towards their velocity limit
   (|qd| in [0.9, 0.999]) so the velocity bounds are active;
-* quadratic and RBFN: the estimator (jaxsf.estimation) run on the laser
+* quadratic and RBFN: the estimator (jaxsf.sensing.estimator) run on the laser
   scans the closed loop took, its estimate at 20 loop states; 12 random
   states with estimates fitted on scans of surfaces 1..4 along the path;
 * loop states with the joint velocities scaled to a largest |qd| of 0.995
@@ -40,10 +40,13 @@ import jax.numpy as jnp  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as hst  # noqa: E402
 
-from jaxsf import estimation, ocp, sensor, solver, surfaces, tasks  # noqa: E402
+from jaxsf.sensing import estimator as estimation  # noqa: E402
+from jaxsf.mpc import ocp, solver, tasks
+from jaxsf.sensing import laser as sensor
+from jaxsf.surface import spline as surfaces
 from jaxsf.config import ExperimentConfig  # noqa: E402
 from jaxsf.reference import casadi_ocp as ref  # noqa: E402
-from jaxsf.simulation import LoopStatic, make_run  # noqa: E402
+from jaxsf.loop.closed_loop import LoopStatic, make_run  # noqa: E402
 from sims.closed_loop_states import SteppedLoop  # noqa: E402
 from tests import kkt_oracles  # noqa: E402
 
@@ -549,11 +552,11 @@ def test_riccati_equals_the_dense_condensed_solve(n):
 
 @pytest.mark.parametrize("n", [1, 2, 9, 50])
 def test_fused_riccati_kernel_equals_riccati(n):
-    """The fused Riccati kernel (jaxsf.riccati_kernel, Pallas; interpreted off
+    """The fused Riccati kernel (jaxsf.mpc.fused, Pallas; interpreted off
     a GPU), vmapped over a batch of 3 as the sweep runs it,
     gives the steps of riccati_solve to 1e-10 relative on random SPD LQ
     problems, and a non-finite step when the reduced Hessian is indefinite."""
-    from jaxsf.riccati_kernel import riccati_solve_fused
+    from jaxsf.mpc.fused import riccati_solve_fused
 
     rng = np.random.default_rng(23 + n)
     probs = [_random_lq(rng, n) for _ in range(3)]
@@ -569,7 +572,7 @@ def test_fused_riccati_kernel_equals_riccati(n):
 
 
 def _padded_lq(rng, n, N):
-    """A random n-stage SPD LQ problem padded to N stages as jaxsf.solver pads
+    """A random n-stage SPD LQ problem padded to N stages as jaxsf.mpc.solver pads
     (Q = 0, q = 0, R = 1, r = 0 on the padding)."""
     Q, q, R, r = (np.asarray(a) for a in _random_lq(rng, n))
     pad = lambda a, v: np.concatenate([a, np.full((N - n,) + a.shape[1:], v)], 0)  # noqa: E731
@@ -581,7 +584,7 @@ def test_fused_riccati_kernel_ragged_equals_padded():
     problem of a mixed-horizon batch (n = 1, 7, 50 of N = 50): dU and dX are
     those of the padded sweep to the bit, and the active part equals
     riccati_solve of the unpadded problem to 1e-10 relative."""
-    from jaxsf.riccati_kernel import riccati_solve_fused
+    from jaxsf.mpc.fused import riccati_solve_fused
 
     rng = np.random.default_rng(5)
     N, ns = 50, (1, 7, 50)
@@ -609,7 +612,7 @@ def test_fused_riccati_kernel_lowers_to_one_triton_call_for_cuda(ragged):
     needs the GPU machine (sims.profile_gpu fused)."""
     import re
 
-    from jaxsf.riccati_kernel import riccati_solve_fused
+    from jaxsf.mpc.fused import riccati_solve_fused
 
     B, N = 4, 50
     args = (jnp.zeros((B, N, 12, 12)), jnp.zeros((B, N, 12)), jnp.ones((B, N, 6)), jnp.zeros((B, N, 6)),

@@ -4,10 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsf import kinematics as K
-from jaxsf import surfaces as S
-from jaxsf import tasks
 from jaxsf.config import ExperimentConfig, SurfaceConfig
+from jaxsf.mpc import tasks
+from jaxsf.robot import kinematics as K
+from jaxsf.surface import spline as S
 
 CFG = ExperimentConfig()
 IDENTITY = S.surface_frame(SurfaceConfig())

@@ -6,9 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxsf import models
-from jaxsf import surfaces as S
 from jaxsf.config import SurfaceConfig
+from jaxsf.surface import models, spline as S
 
 CFG = SurfaceConfig()
 H, X0, Y0 = 0.2, 0.1, -1.2

@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as hst
 
 import jaxsf
-from jaxsf import simulation as sim
-from jaxsf import sweep as sw
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.loop import closed_loop as sim
+from jaxsf.surface.spline import make_bspline, surface_frame
+from jaxsf.sweep import execute as sw
 from tests import drift
 
 
@@ -206,7 +206,7 @@ def test_plan_and_tasks_mixed():
     assert all(t.models == sweep.models for t in tasks)
     assert sw.default_mixed(3) and not sw.default_mixed(1)  # mixed whenever there is something to mix
     runs = sw.build_runs(groups[2], cfg, n_pad_to=1)
-    assert np.asarray(runs.model).tolist() == [jaxsf.models.kind_index(k.model) for k in groups[2].keys]
+    assert np.asarray(runs.model).tolist() == [jaxsf.surface.models.kind_index(k.model) for k in groups[2].keys]
     bad = sim.make_run(make_bspline(0, cfg.surface), surface_frame(cfg.surface), cfg, 5)
     with pytest.raises(ValueError, match="RunParams.model"):
         sim.loop_init(groups[0].static, bad)
@@ -469,7 +469,7 @@ def test_pick_task_splits_the_cpu_buckets_evenly():
     choices give the even split {N50, N40} / {N10-20, N30, N<=5} that
     longest-first misses; a lone task or a too-large search falls back to the
     longest; the estimates are those sweep_tasks orders by."""
-    from jaxsf.sweep import pick_task, sweep_tasks, task_cost, task_name
+    from jaxsf.sweep.execute import pick_task, sweep_tasks, task_cost, task_name
 
     from jaxsf.config import SweepConfig
 

@@ -1,4 +1,4 @@
-"""Analytical task derivatives (jaxsf.tasks.task_derivatives, the kinematics
+"""Analytical task derivatives (jaxsf.mpc.tasks.task_derivatives, the kinematics
 joint-axis derivatives, models.height_jet) against jax AD of the plain
 functions and against central finite differences.
 
@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsf import kinematics as K
-from jaxsf import models, surfaces, tasks
 from jaxsf.config import ExperimentConfig
+from jaxsf.mpc import tasks
+from jaxsf.robot import kinematics as K
+from jaxsf.surface import models, spline as surfaces
 
 CFG = ExperimentConfig()
 ROBOT, TOOL = CFG.robot, CFG.tool

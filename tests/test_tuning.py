@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from jaxsf import implicit, ocp, solver, surfaces, tasks, tuning
-from jaxsf import simulation as sim
+from jaxsf import tuning
 from jaxsf.config import ExperimentConfig, TaskConfig
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mpc import implicit, ocp, solver, tasks
+from jaxsf.surface import spline as surfaces
 
 jax.config.update("jax_enable_x64", True)
 

@@ -2,7 +2,7 @@
 
 Nothing here imports the JAX task/kinematics code: the kinematics, surface
 models and task errors are re-derived from ``docs/scenario.md`` in CasADi SX so
-that :mod:`jaxsf.tasks` and the JAX solver can be checked against it.
+that :mod:`jaxsf.mpc.tasks` and the JAX solver can be checked against it.
 """
 from jaxsf.reference.casadi_ocp import (  # noqa: F401
     OCPSolution,

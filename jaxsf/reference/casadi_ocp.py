@@ -1,6 +1,6 @@
 """The MPC OCP of eq. 19 built in CasADi and solved with FATROP or IPOPT.
 
-This is the *independent reference* for :mod:`jaxsf.tasks` and the JAX SQP
+This is the *independent reference* for :mod:`jaxsf.mpc.tasks` and the JAX SQP
 solver.  It does not import the JAX kinematics, models or task code: the UR10
 standard-DH forward kinematics, the task-frame offset, the three surface
 models (quadratic, RBFN, bicubic B-spline with its piecewise basis written

@@ -1,7 +1,7 @@
 """Results tables, the paper's claims, and figures (Figs. 4-6, per-run traces).
 
 Everything here works on plain run records (dicts, see
-:func:`jaxsf.sweep.run_record`) and numpy arrays; figures use matplotlib's
+:func:`jaxsf.sweep.execute.run_record`) and numpy arrays; figures use matplotlib's
 headless Agg backend.
 """
 from __future__ import annotations
@@ -47,7 +47,7 @@ def results_csv(records: Sequence[Dict]) -> str:
 def _table(records, models, horizons, seeds, metric="J"):
     """metric[model][horizon] -> array over seeds, the median over each
     run's replicas (NaN where missing)."""
-    from jaxsf.claims import pooled
+    from jaxsf.report.claims import pooled
 
     t = pooled(records, metric)
     return {m: {n: np.array([t.get((m, n), {}).get(s, np.nan) for s in seeds]) for n in horizons} for m in models}
@@ -87,7 +87,7 @@ def fig6(timing: Optional[Dict], path: str) -> None:
     horizon, MPC solve (median and worst p95 over the runs) and estimator
     update (median, dashed level per model), against the 10 ms sample time.
 
-    ``timing``: :func:`jaxsf.claims.timing_from_records`, optionally with a
+    ``timing``: :func:`jaxsf.report.claims.timing_from_records`, optionally with a
     "fatrop" table {model: {N: {"median_ms"}}} drawn beside it; None: the
     axes say that the sweep was not timed (a vmapped, batched sweep)."""
     plt = _plt()

@@ -12,7 +12,7 @@ integrated reference of the MJX dynamic plant), threaded through the loop:
 ``"double_integrator"`` is the paper's simulation plant, the same exact ZOH
 double integrator as the MPC model (eq. 7); its pstate is None and it has no
 torque model (``peak_torque`` is NaN).  ``"mjx_ideal"`` and ``"mjx_dynamic"``
-(:mod:`jaxsf.mjx_plant`) are registered on first use, so ``import jaxsf``
+(:mod:`jaxsf.mjx.plant`) are registered on first use, so ``import jaxsf``
 does not import MJX.  ``plant_step(kind, params, x, u, dt) -> x`` remains for
 stateless plants.
 """
@@ -23,7 +23,7 @@ from typing import Callable, Dict, NamedTuple, Optional
 
 import jax.numpy as jnp
 
-from jaxsf.ocp import NU
+from jaxsf.mpc.ocp import NU
 
 PLANT_KINDS = ("double_integrator", "mjx_ideal", "mjx_dynamic")
 
@@ -56,7 +56,7 @@ def _no_torque(pstate):
 
 _PLANTS: Dict[str, Plant] = {}
 # Kinds whose module registers them on import (kept out of ``import jaxsf``).
-_LAZY = {"mjx_ideal": "jaxsf.mjx_plant", "mjx_dynamic": "jaxsf.mjx_plant"}
+_LAZY = {"mjx_ideal": "jaxsf.mjx.plant", "mjx_dynamic": "jaxsf.mjx.plant"}
 
 
 def register_plant(kind: str, step: Callable, init: Optional[Callable] = None,

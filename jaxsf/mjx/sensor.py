@@ -1,7 +1,7 @@
 """The line laser by ``mjx.ray`` against triangle meshes of the surfaces.
 
-An alternative to the exact B-spline sensor (:mod:`jaxsf.sensor`) with the
-same output (:class:`~jaxsf.sensor.Scan`).  The beams (origins and the task
+An alternative to the exact B-spline sensor (:mod:`jaxsf.sensing.laser`) with the
+same output (:class:`~jaxsf.sensing.laser.Scan`).  The beams (origins and the task
 +z direction) come from the JAX kinematics, which MJX's site kinematics
 matches to rounding; only the intersection is MuJoCo's.
 
@@ -20,7 +20,7 @@ the pose; the lifted meshes cost as much as the run's own.
 
 Accuracy: the mesh is the piecewise-linear interpolant of s on a grid of
 spacing ``resolution``; the vertical chord error is at most M r^2 / 4 (M the
-largest Hessian norm, :func:`jaxsf.mjx_scene.bspline_mesh`), stored in
+largest Hessian norm, :func:`jaxsf.mjx.scene.bspline_mesh`), stored in
 float32 by MuJoCo (~1e-8 m).  A beam that hits nothing within range, or
 hits outside the meshed rectangle, returns no point.
 
@@ -37,10 +37,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxsf import kinematics, mjx_scene
 from jaxsf.config import RobotConfig, ToolConfig
-from jaxsf.sensor import Scan
-from jaxsf.surfaces import BSpline, SurfaceFrame
+from jaxsf.mjx import scene as mjx_scene
+from jaxsf.robot import kinematics
+from jaxsf.sensing.laser import Scan
+from jaxsf.surface.spline import BSpline, SurfaceFrame
 
 FAR = 1.0e3  # m, how far the other runs' surfaces are lifted
 # Default meshed rectangle (surface frame): the path x = 0.7 from y = -0.75 for
@@ -126,7 +127,7 @@ def posed_data(scene: RayScene, index, frame: SurfaceFrame):
 def scan(name: str, index, q, frame: SurfaceFrame, robot: RobotConfig = RobotConfig(),
          tool: ToolConfig = ToolConfig(), key=None) -> Scan:
     """One laser scan at joint angles ``q`` (6,) against surface ``index`` of
-    the registered scene ``name``, posed by ``frame``; as :func:`jaxsf.sensor.scan`
+    the registered scene ``name``, posed by ``frame``; as :func:`jaxsf.sensing.laser.scan`
     (points in surface coordinates, Gaussian range noise with ``key`` and
     ``tool.noise_sigma > 0``)."""
     scene = get_scene(name)

@@ -8,7 +8,7 @@ s_theta is refitted by
 
 with w_j = 1 for a valid point and 0 otherwise.  ``theta_reg`` is every
 parameter for the quadratic (eq. 2) and only the weights ``a`` for the RBFN
-(eqs. 3-4).  The same API serves the three models of :mod:`jaxsf.models`
+(eqs. 3-4).  The same API serves the three models of :mod:`jaxsf.surface.models`
 (static ``kind``):
 
 * ``estimator_init(kind, scan, cfg[, params])`` at t = 0: fills the buffer
@@ -16,7 +16,7 @@ parameter for the quadratic (eq. 2) and only the weights ``a`` for the RBFN
   the t = 0 update, so the MPC can use ``state.params`` straight away;
 * ``estimator_step(kind, state, scan, cfg)`` at every later step.
 
-Kind ``"mixed"`` (:class:`jaxsf.models.MixedParams`, the kind as data)
+Kind ``"mixed"`` (:class:`jaxsf.surface.models.MixedParams`, the kind as data)
 runs the run's own model's update by ``lax.switch`` and writes its result
 into that model's slot of the params.
 
@@ -73,10 +73,13 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve, solve_triangular
 
-from jaxsf import kinematics, models, sensor, tasks
 from jaxsf.config import EstimatorConfig, ExperimentConfig
-from jaxsf.models import QuadraticParams, RBFNParams
-from jaxsf.sensor import Scan
+from jaxsf.mpc import tasks
+from jaxsf.robot import kinematics
+from jaxsf.sensing import laser as sensor
+from jaxsf.sensing.laser import Scan
+from jaxsf.surface import models
+from jaxsf.surface.models import QuadraticParams, RBFNParams
 
 # Status codes (``EstimatorState.status``, int32).
 STATUS_OK = 0  # fitted and converged (quadratic: always, the solve is exact)
@@ -484,7 +487,7 @@ def estimator_init(kind: str, scan: Scan, cfg: EstimatorConfig = EstimatorConfig
     models.check_kind(kind)
     if kind == models.MIXED:
         if not isinstance(params, models.MixedParams):
-            raise ValueError("estimator_init('mixed', ...) needs params, a MixedParams (jaxsf.models.mixed_params)")
+            raise ValueError("estimator_init('mixed', ...) needs params, a MixedParams (jaxsf.surface.models.mixed_params)")
         return _mixed(params, lambda k, p: estimator_init(k, scan, cfg, params=p, mu=mu, fixed_iter=fixed_iter))
     buffer = init_buffer(scan, cfg.buffer_len)
     zero, i0 = jnp.asarray(0.0), jnp.int32(0)

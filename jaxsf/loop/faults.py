@@ -1,7 +1,7 @@
 """Sensor faults injected into the closed loop.
 
 A run's faults are a *traced* pytree :class:`FaultParams` (an optional last
-field ``faults`` of :class:`jaxsf.simulation.RunParams`), so one compiled
+field ``faults`` of :class:`jaxsf.loop.closed_loop.RunParams`), so one compiled
 closed loop serves every fault type and severity, and a vmapped batch mixes
 them.  :class:`FaultConfig` is the validated, hashable recipe that builds it.
 
@@ -23,7 +23,7 @@ derived from the run's sensor key, in this order:
 4. non-finite readings: each valid beam with probability ``nan_prob``
    becomes NaN, with probability ``inf_prob`` +inf (point and range), and
    *stays flagged valid*, as a faulty driver would report it: the estimator
-   must catch it (:func:`jaxsf.estimation.clean_points`);
+   must catch it (:func:`jaxsf.sensing.estimator.clean_points`);
 5. misses: each valid beam with probability ``miss_prob``, and every beam
    whose true hit lies in the ``hole`` box (x_min, x_max, y_min, y_max),
    returns no point (valid False, zero point, range = laser range);
@@ -45,10 +45,11 @@ from typing import NamedTuple, Optional, Tuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import kinematics, sensor
 from jaxsf.config import ExperimentConfig, _finite, _int_in, _positive, _tuple_of
-from jaxsf.sensor import Scan
-from jaxsf.surfaces import BSpline, SurfaceFrame, bspline_height
+from jaxsf.robot import kinematics
+from jaxsf.sensing import laser as sensor
+from jaxsf.sensing.laser import Scan
+from jaxsf.surface.spline import BSpline, SurfaceFrame, bspline_height
 
 # Bits of StepLog.fault: which injected faults changed this step's scan.
 FAULT_MISS = 1  # at least one beam removed (miss probability or hole)

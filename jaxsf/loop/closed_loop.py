@@ -21,10 +21,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import clock, estimation, implicit, models, plants, runtime, sensor, solver, tasks
+from jaxsf import runtime
 from jaxsf.config import ExperimentConfig
-from jaxsf.ocp import OCPStatic, make_data
-from jaxsf.surfaces import BSpline, SurfaceFrame
+from jaxsf.loop import clock
+from jaxsf.mpc import implicit, solver, tasks
+from jaxsf.mpc.ocp import OCPStatic, make_data
+from jaxsf.robot import plants
+from jaxsf.sensing import estimator as estimation, laser as sensor
+from jaxsf.surface import models
+from jaxsf.surface.spline import BSpline, SurfaceFrame
 
 
 class LoopStatic(NamedTuple):
@@ -36,10 +41,10 @@ class LoopStatic(NamedTuple):
     horizon: int  # padded MPC horizon N (the active one is RunParams.horizon <= N)
     cfg: ExperimentConfig
     plant: str = "double_integrator"
-    # "exact" (B-spline intersection) or a name from jaxsf.mjx_sensor.register_scene
+    # "exact" (B-spline intersection) or a name from jaxsf.mjx.sensor.register_scene
     sensor: str = "exact"
     # Reverse-mode path (gradient-based tuning): the MPC differentiated
-    # implicitly (jaxsf.implicit), warm starts without gradient, the RBFN fit
+    # implicitly (jaxsf.mpc.implicit), warm starts without gradient, the RBFN fit
     # in fixed iterations (fori_loop), each step rematerialised (jax.checkpoint)
     # so memory stays O(steps x state).  Same values as the default path.
     differentiable: bool = False
@@ -49,7 +54,7 @@ class LoopStatic(NamedTuple):
     # steps (~1e25 after 30), so its exact gradient is useless for tuning.
     detach_estimate: bool = False
     # Read the wall clock around the estimator update and the MPC solve
-    # (jaxsf.clock), logged as StepLog.est_time / mpc_time.  Single-instance
+    # (jaxsf.loop.clock), logged as StepLog.est_time / mpc_time.  Single-instance
     # times where the loop runs unbatched (the CPU sweep runs run by run).
     timed: bool = False
 
@@ -67,11 +72,11 @@ class RunParams(NamedTuple):
     key: PRNG key for sensor noise; plant: plant parameters (None for the
     double integrator); sensor: sensor parameters (None for the exact sensor,
     the run's surface index in the scene for an mjx-ray sensor);
-    faults: sensor faults (jaxsf.faults.FaultParams; None: no faults, and
+    faults: sensor faults (jaxsf.loop.faults.FaultParams; None: no faults, and
     the loop is the fault-free program); est_mu: optional () estimator
     regularisation mu replacing cfg.estimator's mu_quad / mu_rbf (traced,
     so it can be tuned); model: () int32 index of the run's surface model in
-    :data:`jaxsf.models.KINDS`, for LoopStatic.kind "mixed" (None otherwise);
+    :data:`jaxsf.surface.models.KINDS`, for LoopStatic.kind "mixed" (None otherwise);
     q0_offset: optional (6,) [rad] added to the start pose's joint angles
     (a replica's d_r, :func:`jaxsf.config.replica_offset`; None: none).
     """
@@ -115,7 +120,7 @@ class StepLog(NamedTuple):
     est_iterations: jnp.ndarray  # ()
     n_valid: jnp.ndarray  # () valid laser points this step
     tau_peak: jnp.ndarray = None  # (6,) peak |joint torque| in the step [N m], NaN without a torque model
-    fault: jnp.ndarray = None  # () int32 jaxsf.faults.FAULT_* bits injected into this step's scan (0: none)
+    fault: jnp.ndarray = None  # () int32 jaxsf.loop.faults.FAULT_* bits injected into this step's scan (0: none)
     n_gated: jnp.ndarray = None  # () int32 scan points the estimator's outlier gate rejected
     est_time: jnp.ndarray = None  # () s, wall time of the estimator update (LoopStatic.timed; NaN otherwise)
     mpc_time: jnp.ndarray = None  # () s, wall time of the MPC solve (LoopStatic.timed; NaN otherwise)
@@ -125,7 +130,7 @@ def _scan(static: LoopStatic, run: RunParams, x, key):
     cfg = static.cfg
     noisy = cfg.tool.noise_sigma > 0.0
     if static.sensor != "exact":
-        from jaxsf import mjx_sensor  # lazy: MJX only when asked for
+        from jaxsf.mjx import sensor as mjx_sensor  # lazy: MJX only when asked for
 
         return mjx_sensor.scan(static.sensor, run.sensor, x[:6], run.frame, cfg.robot, cfg.tool,
                                key if noisy else None)
@@ -137,7 +142,7 @@ def _faulty_scan(static: LoopStatic, run: RunParams, x, key, k):
     """_scan with ``run.faults`` applied at step ``k``: (Scan, () int32 FAULT_* bits)."""
     if run.faults is None:
         return _scan(static, run, x, key), jnp.int32(0)
-    from jaxsf import faults
+    from jaxsf.loop import faults
 
     return faults.faulty_scan(static, run, x, key, k, _scan)
 
@@ -168,7 +173,7 @@ class Prepared(NamedTuple):
     """What a control step poses before its MPC solve (:func:`loop_prepare`)."""
 
     est: estimation.EstimatorState  # the estimate the MPC uses this step
-    data: object  # jaxsf.ocp.OCPData of this step's OCP
+    data: object  # jaxsf.mpc.ocp.OCPData of this step's OCP
     warm: solver.Solution  # its warm start: the previous solution, shifted
     key: jnp.ndarray  # the loop's PRNG key after this step's split
     n_valid: jnp.ndarray  # () valid laser points of this step's scan
@@ -207,7 +212,7 @@ def loop_prepare(static: LoopStatic, run: RunParams, s: LoopState) -> Prepared:
 
 def loop_solve(static: LoopStatic, data, warm: solver.Solution):
     """The MPC solve of a step: (solution, status, stats, wall time [s] or
-    NaN when the loop is not timed).  :func:`jaxsf.solver.solve`, or its
+    NaN when the loop is not timed).  :func:`jaxsf.mpc.solver.solve`, or its
     implicitly differentiated form for a differentiable loop."""
     st, cfg = static.ocp, static.cfg
     with jax.named_scope("sf_mpc"):
@@ -241,7 +246,7 @@ def loop_finish(static: LoopStatic, run: RunParams, s: LoopState, p: Prepared, s
         ev = tasks.task_params(cfg.task)
         e = tasks.task_errors(x_next, "ground_truth", run.spline, run.frame, ev, cfg.robot, cfg.tool)
         if run.faults is not None:  # a surface step is part of the true surface
-            from jaxsf import faults
+            from jaxsf.loop import faults
 
             e = faults.true_errors(run.faults, e, x_next, run.frame, cfg)
         cost = cfg.sim.dt * tasks.stage_cost(e, u, ev)
@@ -278,7 +283,7 @@ def make_run(spline: BSpline, frame: SurfaceFrame, cfg: ExperimentConfig, horizo
              task: tasks.TaskParams | None = None, plant=None, sensor=None, faults=None,
              model: str | None = None, q0_offset=None) -> RunParams:
     """RunParams for one run with the configuration's task parameters
-    (``faults``: a jaxsf.faults.FaultParams, or None for none; ``model``:
+    (``faults``: a jaxsf.loop.faults.FaultParams, or None for none; ``model``:
     the run's surface model for a "mixed" loop, None otherwise;
     ``q0_offset``: (6,) start offset [rad] of a replica, None for none)."""
     return RunParams(spline, frame, tasks.task_params(cfg.task) if task is None else task,

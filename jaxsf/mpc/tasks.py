@@ -11,7 +11,7 @@ r_x, r_y, r_z its axes, all in the surface frame, and n = (ds/dx, ds/dy, -1):
 
 where v = J_p(q) qd is the origin's velocity and R the task rotation, so
 R^T v is the velocity expressed in the task frame.  The surface s is any
-model of :mod:`jaxsf.models` (static ``kind``).
+model of :mod:`jaxsf.surface.models` (static ``kind``).
 """
 from __future__ import annotations
 
@@ -19,9 +19,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from jaxsf import kinematics, models
 from jaxsf.config import ExperimentConfig, RobotConfig, TaskConfig, ToolConfig
-from jaxsf.surfaces import BSpline, SurfaceFrame
+from jaxsf.robot import kinematics
+from jaxsf.surface import models
+from jaxsf.surface.spline import BSpline, SurfaceFrame
 
 N_TASKS = 5
 
@@ -116,7 +117,7 @@ def task_derivatives(x, wm, kind: str, surf_params, frame: SurfaceFrame, task: T
         de/dq   = dphi/dy . dy/dq,
         Hess_q  = sum_k dphi/dy_k Hess_q y_k + (dy/dq)^T Hess_y phi (dy/dq),
     where the q-derivatives of p, r_y, r_z (and of v, which needs the third
-    derivative of p) come from :mod:`jaxsf.kinematics` (``point_derivatives``,
+    derivative of p) come from :mod:`jaxsf.robot.kinematics` (``point_derivatives``,
     ``direction_derivatives``), and Hess_y phi has only the blocks
     (p_xy, p_xy) (surface curvature, through s and the normal), (p_xy, r_z)
     (normal gradient) and (r_y, v) (the product in e_5).  The qd-qd block is

@@ -1,4 +1,4 @@
-"""MJX plants of the closed loop: the rigid-body UR10 of :mod:`jaxsf.mjx_scene`.
+"""MJX plants of the closed loop: the rigid-body UR10 of :mod:`jaxsf.mjx.scene`.
 
 Both plants step the MJX model (DH geometry, UR link masses, gravity, one
 torque motor per joint) with ``n_sub`` semi-implicit Euler substeps of
@@ -52,7 +52,7 @@ constraint solver every substep); Euler's implicit damping is disabled
 because the joints have no damping (it would refactor M every substep).
 
 Importing this module registers ``"mjx_ideal"`` and ``"mjx_dynamic"`` (default
-:class:`~jaxsf.config.RobotConfig`, ``n_sub`` = 5) in :mod:`jaxsf.plants`;
+:class:`~jaxsf.config.RobotConfig`, ``n_sub`` = 5) in :mod:`jaxsf.robot.plants`;
 :func:`register_mjx_plant` registers variants.
 """
 from __future__ import annotations
@@ -65,8 +65,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxsf import mjx_scene, plants
 from jaxsf.config import RobotConfig, ToolConfig
+from jaxsf.mjx import scene as mjx_scene
+from jaxsf.robot import plants
 
 DEFAULT_N_SUB = 5  # h = 2 ms for dt = 10 ms, MuJoCo's default timestep
 DEFAULT_OMEGA = 50.0  # rad/s, closed-loop natural frequency of the joint PD

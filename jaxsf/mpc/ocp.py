@@ -16,9 +16,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import tasks
 from jaxsf.config import RobotConfig, ToolConfig
-from jaxsf.surfaces import SurfaceFrame
+from jaxsf.mpc import tasks
+from jaxsf.surface.spline import SurfaceFrame
 
 NX, NU = 12, 6
 
@@ -28,7 +28,7 @@ class OCPData(NamedTuple):
 
     x0: (12,) measured state.  surf: surface-model parameter pytree (the
     estimate, or the ground-truth BSpline).  frame: surface frame.
-    task: :class:`jaxsf.tasks.TaskParams` (weights, lambda, references).
+    task: :class:`jaxsf.mpc.tasks.TaskParams` (weights, lambda, references).
     mask: (N,) 1.0 for the stages of the actual horizon, 0.0 for padding
       stages (a horizon n <= N is solved as an N-stage problem whose stages
       k >= n carry no cost and no bounds; their inputs stay exactly zero, so

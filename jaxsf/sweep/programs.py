@@ -161,7 +161,7 @@ def _read(path: str):
 
 
 def _write(path: str, exported, in_tree, out_tree) -> None:
-    from jaxsf.sweep import atomic_write_bytes  # lazy: jaxsf.sweep imports this module
+    from jaxsf.sweep.execute import atomic_write_bytes  # lazy: jaxsf.sweep.execute imports this module
 
     buf = io.BytesIO()
     buf.write(_MAGIC)

@@ -49,10 +49,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import ocp as ocp_mod
 from jaxsf import runtime
 from jaxsf.config import MPCConfig
-from jaxsf.ocp import NU, NX, OCPData, OCPStatic
+from jaxsf.mpc import ocp as ocp_mod
+from jaxsf.mpc.ocp import NU, NX, OCPData, OCPStatic
 
 # Status codes (per problem).
 CONVERGED = 0
@@ -207,7 +207,7 @@ def riccati_solve(dt: float, Q, q, R, r):
                 + sum_{k=1}^N 1/2 dx_k^T Q_k dx_k + q_k^T dx_k
     s.t. dx_{k+1} = A dx_k + B du_k, dx_0 = 0,
 
-    for the double integrator of :func:`jaxsf.ocp.dynamics_matrices`,
+    for the double integrator of :func:`jaxsf.mpc.ocp.dynamics_matrices`,
     A = [[I, dt I], [0, I]], B = [[h I], [dt I]] with h = dt^2/2.  The
     products with A and B are written as block sums (B^T P = h P_q + dt P_qd
     for the row blocks P_q, P_qd of P, M A = [M_q, dt M_q + M_qd] for the
@@ -262,7 +262,7 @@ def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r, n_active=None):
     uses it, to skip the padding's backward sweep (same result).
     """
     if cfg.kkt_solver == "fused":
-        from jaxsf.riccati_kernel import riccati_solve_fused
+        from jaxsf.mpc.fused import riccati_solve_fused
 
         return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
     return riccati_solve(dt, Q, q, R, r)

@@ -6,7 +6,7 @@ A model is a *static* kind string plus a parameter pytree of arrays:
   s(x, y) = t0 + t1 x + t2 y + t3 x^2 + t4 x y + t5 y^2.
 * ``"rbfn"`` (eqs. 3-4): :class:`RBFNParams`,
   s(x, y) = sum_i a_i exp(-eps_i^2 ((x - cx_i)^2 + (y - cy_i)^2)).
-* ``"ground_truth"``: :class:`jaxsf.surfaces.BSpline`.
+* ``"ground_truth"``: :class:`jaxsf.surface.spline.BSpline`.
 
 All coordinates are surface-frame coordinates [m].  ``height``,
 ``gradient`` and ``normal`` have the same signature for every kind, so the
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsf.config import MODEL_KINDS
-from jaxsf.surfaces import BSpline, bspline_height
+from jaxsf.surface.spline import BSpline, bspline_height
 
 
 class QuadraticParams(NamedTuple):

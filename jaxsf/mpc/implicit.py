@@ -1,6 +1,6 @@
 """The MPC solve, differentiated implicitly at its solution (for gradient-based tuning).
 
-``solve(st, cfg, data, warm)`` returns exactly what :func:`jaxsf.solver.solve`
+``solve(st, cfg, data, warm)`` returns exactly what :func:`jaxsf.mpc.solver.solve`
 returns, and its U and X carry reverse-mode gradients with respect to every
 array of ``data`` (x0, the surface-model parameters, the task parameters,
 the frame).  The warm start and the multipliers carry none.  The solver's
@@ -28,7 +28,7 @@ system  R_y^T a = (w_bar, 0)  is one equality-constrained LQ problem,
 
     min_v 1/2 v^T K v - w_bar^T v   s.t.  v_{k+1} = A v_k + B v_u,k,  v_0 = 0,
 
-solved by :func:`jaxsf.solver.riccati_solve`; nu is its costate.  Then
+solved by :func:`jaxsf.mpc.solver.riccati_solve`; nu is its costate.  Then
 p_bar = -R_p^T a:  theta_bar = -grad_theta( v . c grad_w F(w, theta) )
 (a Hessian-vector product) and  x0_bar = A^T nu_0  (x0 enters only x_1 = A x0 + B u_0).
 
@@ -57,10 +57,9 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from jaxsf import ocp as ocp_mod
-from jaxsf import solver
 from jaxsf.config import MPCConfig
-from jaxsf.ocp import OCPData, OCPStatic
+from jaxsf.mpc import ocp as ocp_mod, solver
+from jaxsf.mpc.ocp import OCPData, OCPStatic
 
 
 def _scaled_cost(st: OCPStatic, c, data: OCPData, U, X):
@@ -148,7 +147,7 @@ _attach.defvjp(_attach_fwd, _attach_bwd)
 
 
 def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: solver.Solution):
-    """:func:`jaxsf.solver.solve` with implicit reverse-mode derivatives.
+    """:func:`jaxsf.mpc.solver.solve` with implicit reverse-mode derivatives.
 
     Same arguments and results.  Only ``solution.U`` and ``solution.X`` are
     differentiable (w.r.t. ``data``); the multipliers, mu, status and stats,

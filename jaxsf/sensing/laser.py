@@ -18,9 +18,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf import kinematics, models
 from jaxsf.config import RobotConfig, ToolConfig
-from jaxsf.surfaces import SurfaceFrame
+from jaxsf.robot import kinematics
+from jaxsf.surface import models
+from jaxsf.surface.spline import SurfaceFrame
 
 N_BRACKET = 33  # samples along the beam; 0.40 m / 32 = 12.5 mm spacing
 N_REFINE = 30  # safeguarded Newton/bisection steps
@@ -37,7 +38,7 @@ def intersect_beam(origin_s, direction_s, kind: str, surf_params, max_range: flo
 
     origin_s, direction_s: (3,) in surface-frame coordinates (direction unit).
     ``height_fn(x, y)``: optional surface replacing ``models.height(kind,
-    surf_params, .)`` (e.g. the stepped surface of :mod:`jaxsf.faults`); the
+    surf_params, .)`` (e.g. the stepped surface of :mod:`jaxsf.loop.faults`); the
     safeguarded bracket/bisection also handles a discontinuous surface.
     """
     if height_fn is None:

@@ -1,7 +1,7 @@
 """MuJoCo / MJX scene of the UR10 generated from the DH table, plus surface meshes.
 
 The MJCF is built from the same :class:`~jaxsf.config.RobotConfig` DH table
-as :mod:`jaxsf.kinematics`, so C MuJoCo, MJX and the JAX forward kinematics
+as :mod:`jaxsf.robot.kinematics`, so C MuJoCo, MJX and the JAX forward kinematics
 agree to rounding.  With T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i):
 
 * body ``link{i}`` (i = 1..6) sits at DH frame i-1 (``link1`` at the world
@@ -16,7 +16,7 @@ Hence the ``flange`` body frame is the DH flange (``ee``) frame, and
 indices are :data:`SITE_IDS`): ``ee`` (flange origin), ``task`` (flange
 translated by ``tool.task_offset`` along z) and ``laser`` (task coordinates
 (0, beam_y, beam_z): the centre of the beam line, as
-:func:`jaxsf.kinematics.laser_pose`); all with the flange orientation.
+:func:`jaxsf.robot.kinematics.laser_pose`); all with the flange orientation.
 
 Link ``i`` carries the UR mass ``robot.masses[i]`` as a solid cylinder along
 the segment from its origin to its child's origin (capsule geom of the same
@@ -46,7 +46,7 @@ import mujoco
 import numpy as np
 
 from jaxsf.config import RobotConfig, ToolConfig
-from jaxsf.surfaces import BSpline, SurfaceFrame, bspline_height
+from jaxsf.surface.spline import BSpline, SurfaceFrame, bspline_height
 
 def _mjx():
     """``mujoco.mjx``, imported on first use (it costs seconds and is not

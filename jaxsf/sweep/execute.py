@@ -12,7 +12,7 @@ Recipe::
 
 Horizons: ``strategy="pad"`` solves every run of a model as an N_max-stage
 OCP whose stages beyond its own horizon are masked (no cost, no bounds, zero
-inputs; see :func:`jaxsf.ocp.make_data`), so one batch holds all nine
+inputs; see :func:`jaxsf.mpc.ocp.make_data`), so one batch holds all nine
 horizons and one program is compiled per model: the choice for a GPU, where
 a vmapped batch costs about as much as one run and fewer programs mean fewer
 sequential kernel chains.  ``strategy="group"`` compiles one program per
@@ -21,12 +21,12 @@ sequential kernel chains.  ``strategy="group"`` compiles one program per
 share a padded program (:data:`BUCKET_BOUNDS`), long ones, where padding
 would cost most, get their own.  A padded run equals the unpadded one to
 round-off (the warm start repeats the last active stage,
-:func:`jaxsf.solver.shift`).
+:func:`jaxsf.mpc.solver.shift`).
 
 Models: with ``mixed`` (the default for several models, :func:`default_mixed`)
 a group holds the runs of all three models, its LoopStatic kind is "mixed"
-and each run's model is data (RunParams.model; :mod:`jaxsf.models` and
-:mod:`jaxsf.estimation` dispatch by ``lax.switch``), so the solver and the
+and each run's model is data (RunParams.model; :mod:`jaxsf.surface.models` and
+:mod:`jaxsf.sensing.estimator` dispatch by ``lax.switch``), so the solver and the
 loop are traced and compiled once per horizon set instead of once per model
 and horizon set.  Run by run (``lanes=1``, CPU) the switch index is
 unbatched and only the run's own model executes: the cold sweep on a 2-core
@@ -61,11 +61,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsf import models as models_mod
-from jaxsf import simulation as sim
-from jaxsf import solver
 from jaxsf.config import ExperimentConfig, SweepConfig, replica_offset
-from jaxsf.surfaces import make_bspline, surface_frame
+from jaxsf.loop import closed_loop as sim
+from jaxsf.mpc import solver
+from jaxsf.surface import models as models_mod
+from jaxsf.surface.spline import make_bspline, surface_frame
 
 STRATEGIES = ("pad", "group", "bucket")
 
@@ -138,7 +138,7 @@ def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
         raise ValueError(f"sensor must be one of {SENSORS}, got {sensor!r}")
     if sensor == "exact":
         return "exact"
-    from jaxsf import mjx_sensor  # lazy: MJX only when asked for
+    from jaxsf.mjx import sensor as mjx_sensor  # lazy: MJX only when asked for
 
     return mjx_sensor.register_scene(mjx_sensor.ray_scene([make_bspline(s, cfg.surface) for s in sweep.seeds]))
 
@@ -152,7 +152,7 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, strategy: str = "pad", plant
     unfinished runs.  ``sensor``: "exact" or a name from :func:`sensor_name`.
     ``mixed``: the models share their batches (one per horizon set, with
     LoopStatic.kind "mixed", each run's model as data, see
-    :mod:`jaxsf.models`): a third of the programs to compile.  ``timed``:
+    :mod:`jaxsf.surface.models`): a third of the programs to compile.  ``timed``:
     the loops read the wall clock around the estimator and the MPC
     (LoopStatic.timed)."""
     if strategy not in STRATEGIES:
@@ -673,7 +673,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, strategy:
     program for all models per horizon set (see :func:`plan`); None:
     :func:`default_mixed`.  Results do not depend on it beyond round-off.
     ``program_cache``: folder of exported (traced) programs, see
-    :func:`jaxsf.export_cache.cached_program`; None: trace every time.
+    :func:`jaxsf.sweep.programs.cached_program`; None: trace every time.
     ``timed``: log the single-instance estimator and MPC times of every
     step (LoopStatic.timed; records' ``est_ms``/``mpc_ms``); None: when the
     runs go one by one (``lanes`` = 1), where a step's time is one run's.
@@ -802,7 +802,7 @@ def _summarize_batch(logs, follow_step: int):
 
 
 def summarize_on_host(logs, follow_step: int) -> sim.RunSummary:
-    """:func:`jaxsf.simulation.summarize` of every run of a batch of host
+    """:func:`jaxsf.loop.closed_loop.summarize` of every run of a batch of host
     (numpy) logs with a leading run axis, as one jitted call on the CPU.
 
     Returns a RunSummary of numpy arrays with a leading run axis.  On a GPU
@@ -824,11 +824,11 @@ def _programs(groups: Tuple[Group, ...], runs, chunk: int, lanes: int, program_c
     holding all of them, without one large module to compile (27 groups in
     one module: XLA:CPU warned "very slow compile").  Compilation happens at
     each program's first call.  ``program_cache``: a folder of exported
-    programs (:func:`jaxsf.export_cache.cached_program`): traced once, later
+    programs (:func:`jaxsf.sweep.programs.cached_program`): traced once, later
     loaded instead of traced; None: traced every time.  The start programs
     go through it when they are one jitted program (``lanes`` = 0).
     """
-    from jaxsf.export_cache import cached_program
+    from jaxsf.sweep.programs import cached_program
 
     problems = []
 

@@ -1,0 +1,1 @@
+"""The closed loop: one run of laser, estimator, MPC and plant."""

@@ -1,0 +1,1 @@
+"""MuJoCo MJX: the rigid-body plant, the scene and the ray-cast laser."""

@@ -1,0 +1,1 @@
+"""The MPC: the OCP, its task errors, the interior-point SQP solver."""

@@ -1,0 +1,1 @@
+"""Reporting: the claims, tables and figures of a sweep."""

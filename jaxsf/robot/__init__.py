@@ -1,0 +1,1 @@
+"""The robot: UR10 kinematics and the plants that integrate the applied input."""

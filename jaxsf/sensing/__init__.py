@@ -1,0 +1,1 @@
+"""Sensing: the line laser and the surface estimator."""

@@ -1,0 +1,1 @@
+"""The surface: B-spline ground truth and the estimated surface models."""

@@ -1,0 +1,1 @@
+"""The sweep: many closed loops in one call, resumable."""
