@@ -19,7 +19,8 @@ so for the test session):
     batched dots over the horizon, where its call overhead exceeds the work,
     and the elemental emitter compiles the sweep's programs in about 60 %
     of the time.  Measured figures: docs/benchmarks.md.
-  - ``cpu_devices``: that many XLA CPU devices (``--xla_force_host_platform_device_count``).
+  - ``cpu_devices``: that many XLA CPU devices (``--xla_force_host_platform_device_count``,
+    replacing a count ``XLA_FLAGS`` already names).
   - ``single_thread``: XLA:CPU's Eigen thread pool off
     (``--xla_cpu_multi_thread_eigen=false``), as single-instance benchmarks
     against single-threaded solvers need.
@@ -55,12 +56,15 @@ def _jaxlib_version():
         return None
 
 
-def add_xla_flags(flags: Iterable) -> None:
+def add_xla_flags(flags: Iterable, replace: Iterable[str] = ()) -> None:
     """Append ``--name=value`` to ``XLA_FLAGS`` for each (name, value) that
-    it does not already name; nothing with ``JAXSF_KEEP_XLA_FLAGS`` set."""
+    it does not already name, or that is in ``replace`` (its old value is
+    dropped); nothing with ``JAXSF_KEEP_XLA_FLAGS`` set."""
     if os.environ.get("JAXSF_KEEP_XLA_FLAGS"):
         return
-    cur = os.environ.get("XLA_FLAGS", "")
+    replace = set(replace)
+    cur = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                   if f.lstrip("-").split("=", 1)[0] not in replace)
     for name, value in flags:
         if name not in cur:
             cur = f"{cur} --{name}={value}".strip()
@@ -93,7 +97,9 @@ def setup(*, cpu_devices: Optional[int] = None, single_thread: bool = False, gpu
         flags += list(GPU_FLAGS)
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     if effective:
-        add_xla_flags(flags)
+        # An explicit device count wins over an inherited one (a worker
+        # process of a sweep that asked for one device per core).
+        add_xla_flags(flags, replace=["xla_force_host_platform_device_count"] if cpu_devices is not None else [])
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -110,20 +116,3 @@ def require_x64() -> None:
     if not jax.config.read("jax_enable_x64"):
         raise ValueError("jaxsf computes in float64: call jaxsf.runtime.setup() (or set JAX_ENABLE_X64=1) "
                          "before the first JAX computation")
-
-
-# Run by a pinned child before it imports anything else: threads inherit the
-# affinity of the thread that creates them, so the pin must come before
-# numpy or JAX start theirs.  (Not a Popen preexec_fn: that runs Python in a
-# child forked from a process whose other threads may hold locks.)
-_PINNED = ("import os, runpy, sys; os.sched_setaffinity(0, {int(c) for c in sys.argv[1].split(',')}); "
-           "mod = sys.argv[2]; sys.argv = [mod] + sys.argv[3:]; runpy.run_module(mod, run_name='__main__', "
-           "alter_sys=True)")
-
-
-def pinned_command(cpus: Iterable[int], module: str, argv) -> list:
-    """The command line that runs ``python -m module *argv`` pinned to ``cpus``
-    from its first statement on."""
-    import sys
-
-    return [sys.executable, "-c", _PINNED, ",".join(str(int(c)) for c in sorted(cpus)), module, *argv]

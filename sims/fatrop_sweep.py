@@ -26,8 +26,8 @@ iterates, an unconverged FATROP iterate need not satisfy the dynamics, so it
 is never applied.)
 
 Per run (one JSON, plus the step log as NPZ, under ``DIR/runs/`` through
-:class:`jaxsf.sweep.execute.RunStore`; atomic; a rerun skips finished runs): every
-field of :func:`jaxsf.sweep.execute.run_record` (J is the scenario's metric against the
+:class:`jaxsf.sweep.store.RunStore`; atomic; a rerun skips finished runs): every
+field of :func:`jaxsf.sweep.store.run_record` (J is the scenario's metric against the
 true surface; ``status_counts`` uses jaxsf's codes: converged, max_iter =
 FATROP stopped at its iteration limit, nonfinite = any other FATROP failure;
 ``fallbacks`` = steps that applied the shifted plan; ``max_kkt`` = FATROP's
@@ -59,7 +59,7 @@ import numpy as np
 from jaxsf.config import ExperimentConfig, HORIZONS, MODEL_KINDS, SweepConfig
 from jaxsf.loop import closed_loop as sim
 from jaxsf.mpc import solver
-from jaxsf.sweep.execute import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
+from jaxsf.sweep import (RunKey, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
                          plan, run_record)
 from jaxsf.surface.spline import make_bspline, surface_frame
 from sims import bench_mpc
@@ -215,15 +215,15 @@ def fingerprint(cfg: ExperimentConfig, n_steps: int) -> str:
 
 
 def loop_static(key: RunKey, cfg: ExperimentConfig) -> sim.LoopStatic:
-    """The LoopStatic the JAX sweep uses for ``key`` (``jaxsf.sweep.execute.plan``,
-    strategy "group": horizon unpadded)."""
-    (g,) = plan(SweepConfig(seeds=(key.seed,), models=(key.model,), horizons=(key.horizon,)), cfg, "group")
+    """The LoopStatic of ``key``'s run alone (:func:`jaxsf.sweep.plan.plan`:
+    horizon unpadded)."""
+    (g,) = plan(SweepConfig(seeds=(key.seed,), models=(key.model,), horizons=(key.horizon,)), cfg, False)
     return g.static
 
 
 def run_one(key: RunKey, cfg: ExperimentConfig, n_steps: int, fp: str, on_step=None):
     """One FATROP run: (record dict, StepLog).  The record is
-    :func:`jaxsf.sweep.execute.run_record` plus the FATROP fields of the module
+    :func:`jaxsf.sweep.store.run_record` plus the FATROP fields of the module
     docstring (times in ms per step, or s for totals)."""
     static = loop_static(key, cfg)
     run = sim.make_run(make_bspline(key.seed, cfg.surface), surface_frame(cfg.surface), cfg, key.horizon,

@@ -57,7 +57,7 @@ def fig4(cfg, key, log, path: str) -> None:
     from jaxsf.report import tables as report
     from jaxsf.robot import kinematics
     from jaxsf.surface.spline import bspline_height, make_bspline, surface_frame
-    from jaxsf.sweep.execute import on_host
+    from jaxsf.sweep import on_host
 
     # On the CPU and jitted: on a GPU the eager vmapped kinematics were
     # dozens of small device ops, each compiled on its own.
@@ -132,7 +132,7 @@ def _warm() -> None:
     from jaxsf.report import tables as report
     from jaxsf.robot import kinematics
     from jaxsf.surface import spline as surfaces
-    from jaxsf.sweep import execute as sweep
+    from jaxsf import sweep
 
     runtime.setup(gpu=False)  # float64, as in the sweep's process
 

@@ -1,6 +1,6 @@
 """Where a sweep step's time goes on an accelerator (or a CPU).
 
-``python -m sims.profile_gpu PART [--kkt-solver K] [--ls-batch K] [--models M ...] [--lanes L] [--seeds S ...] [--out DIR]``
+``python -m sims.profile_gpu PART [--kkt-solver K] [--ls-batch K] [--models M ...] [--run-by-run] [--seeds S ...] [--out DIR]``
 
 Parts (several may be given; each prints lines tagged with its name):
 
@@ -8,7 +8,7 @@ Parts (several may be given; each prints lines tagged with its name):
   sweep's batch (B = 270 problems, N = 50): its largest relative difference
   from ``riccati_solve`` and its median time per Triton warp count (1, 2, 4,
   8), then padded against ragged (``n_active``) on the sweep's horizon mix.
-* ``loop``: one padded program per model (strategy pad, lanes 0, the GPU
+* ``loop``: one padded program per model (vmapped, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
   count of its batch), ms per such iteration.
@@ -23,7 +23,7 @@ Parts (several may be given; each prints lines tagged with its name):
   step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
   events and events per iteration (launches are what a GPU step pays for);
   leaf events only, so a CPU trace's control-flow thunks are not counted
-  twice.  ``--lanes 1`` profiles the CPU sweep's run-by-run form (its trace
+  twice.  ``--run-by-run`` profiles the CPU sweep's run-by-run form (its trace
   holds every run's events: limit it with ``--seeds``).
 """
 from __future__ import annotations
@@ -239,9 +239,9 @@ def fused(batch: int = 270, N: int = 50):
         print(f"fused ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
 
 
-def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0, seeds=None):
+def _group_program(model: str, mpc: Dict, chunk: int, steps: int, vmap: bool = True, seeds=None):
     from jaxsf import config
-    from jaxsf.sweep import execute as sw
+    from jaxsf import sweep as sw
 
     cfg0 = config.default_config()
     cfg = cfg0.replace(mpc=dataclasses.replace(cfg0.mpc, **mpc),
@@ -249,21 +249,21 @@ def _group_program(model: str, mpc: Dict, chunk: int, steps: int, lanes: int = 0
     # "mixed": the GPU sweep's program, all three models in one padded batch.
     models = tuple(config.MODEL_KINDS) if model == "mixed" else (model,)
     sweep = config.SweepConfig(models=models, **({} if seeds is None else {"seeds": tuple(seeds)}))
-    g = sw.plan(sweep, cfg, "pad", mixed=model == "mixed")[0]
+    (g,) = sw.plan(sweep, cfg, True)
     runs = sw.build_runs(g, cfg)
-    return runs, sw.make_init((g,), lanes)((runs,)), sw.make_advance((g,), chunk, lanes)
+    return runs, sw.make_init((g,), vmap)((runs,)), sw.make_advance((g,), chunk, vmap)
 
 
 def _label(mpc: Dict) -> str:
     return f"{mpc['kkt_solver']} ls{mpc.get('ls_batch', 1)}"
 
 
-def loop(models, mpc: Dict, chunk: int = 25, lanes: int = 0, seeds=None):
+def loop(models, mpc: Dict, chunk: int = 25, vmap: bool = True, seeds=None):
     """``mpc``: MPCConfig fields (kkt_solver, num_warps, ls_batch)."""
     import jax
 
     for model in models:
-        runs, s, adv = _group_program(model, mpc, chunk, 2 * chunk, lanes, seeds)
+        runs, s, adv = _group_program(model, mpc, chunk, 2 * chunk, vmap, seeds)
         t0 = time.perf_counter()
         s, _ = jax.block_until_ready(adv((runs,), s))
         t_first = time.perf_counter() - t0
@@ -277,10 +277,10 @@ def loop(models, mpc: Dict, chunk: int = 25, lanes: int = 0, seeds=None):
               flush=True)
 
 
-def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes: int = 0, seeds=None):
+def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, vmap: bool = True, seeds=None):
     import jax
 
-    runs, s, adv = _group_program(model, mpc, steps, 2 * steps, lanes, seeds)
+    runs, s, adv = _group_program(model, mpc, steps, 2 * steps, vmap, seeds)
     # One compiled executable, run and read: its text maps kernels to stages.
     adv = adv.lower((runs,), s).compile()
     scopes = hlo_scopes(adv.as_text())
@@ -296,11 +296,11 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, lanes:
         return
     events = read_trace(files[-1])  # read once, summed twice
     agg = aggregate_trace(events)
-    # Vmapped (lanes 0) every run does the batch's largest count; run by run, each its own.
+    # Vmapped every run does the batch's largest count; run by run, each its own.
     it = np.asarray(logs[0].mpc_iterations)
-    mx = int(it.max(axis=0).sum() if lanes == 0 else it.sum())
+    mx = int(it.max(axis=0).sum() if vmap else it.sum())
     print(f"trace {model} {_label(mpc)}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations"
-          f" ({'largest per step' if lanes == 0 else 'all runs'})"
+          f" ({'largest per step' if vmap else 'all runs'})"
           f" {mx}; device events {agg['device_events']}, device busy {agg['device_busy_us'] / 1e3:.1f} ms")
     for p, t, c, us in agg["threads"][:6]:
         print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
@@ -322,9 +322,9 @@ def _parse(argv):
     ap.add_argument("--out", default="/tmp/jaxsf_profile", help="folder for the trace files")
     ap.add_argument("--num-warps", type=int, default=2, help="Triton warps per problem of the fused kernel")
     ap.add_argument("--ls-batch", type=int, default=1, help="Armijo trials side by side (MPCConfig.ls_batch)")
-    ap.add_argument("--lanes", type=int, default=0,
-                    help="runs vmapped side by side in the loop/trace program (0: all, the GPU sweep's; 1: one after "
-                         "another, the CPU sweep's; its trace records every run's events: limit --seeds)")
+    ap.add_argument("--run-by-run", action="store_true",
+                    help="the loop/trace program runs one run after another (the CPU sweep's form; its trace "
+                         "records every run's events: limit --seeds) instead of vmapping them (the GPU sweep's)")
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="surface seeds of the program (default 0..9)")
     return ap.parse_args(argv)
 
@@ -344,9 +344,9 @@ def main(argv=None):
         if part == "fused":
             fused()
         elif part == "loop":
-            loop(args.models, mpc, lanes=args.lanes, seeds=args.seeds)
+            loop(args.models, mpc, vmap=not args.run_by_run, seeds=args.seeds)
         else:
-            trace(args.models[0], mpc, args.out, lanes=args.lanes, seeds=args.seeds)
+            trace(args.models[0], mpc, args.out, vmap=not args.run_by_run, seeds=args.seeds)
 
 
 if __name__ == "__main__":

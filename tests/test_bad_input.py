@@ -25,7 +25,8 @@ from hypothesis import strategies as st
 from jaxsf import config as C
 from jaxsf.loop import faults as F
 from jaxsf.report import tables as report
-from jaxsf.sweep import execute as sw
+from jaxsf import sweep as sw
+from jaxsf.sweep import store
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -88,8 +89,8 @@ FLAT = st.one_of(SCALARS, st.lists(SCALARS, max_size=6), st.dictionaries(st.text
 
 def test_good_record_has_the_fields_run_record_writes():
     """GOOD is the base of the record tests below: a valid record with every
-    field jaxsf.sweep.execute.run_record writes, so a bad field is the only fault."""
-    assert set(GOOD) == {"seed", "model", "horizon", "replica", "fingerprint", *sw.SUMMARY_FIELDS}
+    field jaxsf.sweep.store.run_record writes, so a bad field is the only fault."""
+    assert set(GOOD) == {"seed", "model", "horizon", "replica", "fingerprint", *store.SUMMARY_FIELDS}
     assert sw.validate_record(dict(GOOD)) == GOOD
 
 
@@ -179,7 +180,7 @@ def _meta(obj):
        cut=st.integers(0, 10000), shape=st.lists(st.integers(0, 3), max_size=3))
 def test_checkpoint_garbage_is_reported_never_raised(tmp_path_factory, kind, junk, meta, cut, shape):
     path = os.path.join(str(tmp_path_factory.mktemp("h9_ck")), "checkpoint.npz")
-    sw.save_checkpoint(path, "fp", 7, LIKE)
+    store.save_checkpoint(path, "fp", 7, LIKE)
     good = open(path, "rb").read()
     if kind == "bytes":
         blob = junk
@@ -192,7 +193,7 @@ def test_checkpoint_garbage_is_reported_never_raised(tmp_path_factory, kind, jun
                      "a1": np.zeros(2, np.int64), "a2": np.ones(4)})
     with open(path, "wb") as f:
         f.write(blob)
-    n, tree, msg = sw.load_checkpoint(path, "fp", LIKE)
+    n, tree, msg = store.load_checkpoint(path, "fp", LIKE)
     if tree is None:
         assert n == 0 and isinstance(msg, str) and "starting over" in msg
     else:  # only a checkpoint that is really this one loads
@@ -209,12 +210,12 @@ def jax_leaves(t):
 
 def test_checkpoint_roundtrip_and_mismatch(tmp_path):
     path = str(tmp_path / "checkpoint.npz")
-    sw.save_checkpoint(path, "fp", 7, LIKE)
-    n, tree, msg = sw.load_checkpoint(path, "fp", LIKE)
+    store.save_checkpoint(path, "fp", 7, LIKE)
+    n, tree, msg = store.load_checkpoint(path, "fp", LIKE)
     assert n == 7 and msg is None
     assert all(np.array_equal(a, b) for a, b in zip(jax_leaves(tree), jax_leaves(LIKE)))
-    assert sw.load_checkpoint(path, "other", LIKE)[2].endswith("starting over")
-    assert sw.load_checkpoint(str(tmp_path / "absent.npz"), "fp", LIKE) == (0, None, None)
+    assert store.load_checkpoint(path, "other", LIKE)[2].endswith("starting over")
+    assert store.load_checkpoint(str(tmp_path / "absent.npz"), "fp", LIKE) == (0, None, None)
 
 
 # ---------------------------------------------------------------- tuned weights (once jaxsf.tuning exists)
@@ -341,14 +342,22 @@ def _alive(pid):
         return False
 
 
+def _children(pid):
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            out += [int(c) for c in f.read().split()]
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc to watch the worker processes")
 def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
     """``--workers 2``: SIGKILL the sweep once a worker has checkpointed; both
     workers exit with it (none keeps writing into the folder), and the rerun
     finishes with the records of an uninterrupted sweep."""
-    args = ["--models", "ground_truth", "--seeds", "0", "--horizons", "1", "2", "--duration", "0.3", "--follow-start", "0.1",
-            "--chunk", "5", "--no-progress", "--workers", "2", "--strategy", "group"]
+    args = ["--models", "ground_truth", "--seeds", "0", "--horizons", "1", "10", "--duration", "0.3", "--follow-start", "0.1",
+            "--chunk", "5", "--no-progress", "--workers", "2"]
 
     def sweep(out):
         return subprocess.Popen([sys.executable, "-m", "sims.sweep", "--out", out] + args, cwd=REPO,
@@ -357,8 +366,8 @@ def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
     ref, out = str(tmp_path / "ref"), str(tmp_path / "killed")
     p_ref = sweep(ref)
     p = sweep(out)
-    wdir = os.path.join(out, "workers")
     t0 = time.time()
+
     def checkpointed():
         return os.path.isdir(out) and any(f.startswith("checkpoint_") for f in os.listdir(out))
 
@@ -366,8 +375,8 @@ def test_sigkill_with_workers_leaves_no_orphans_and_resumes(tmp_path):
         assert p.poll() is None, "the sweep ended before a worker checkpoint:\n" + p.stdout.read()
         assert time.time() - t0 < 900
         time.sleep(0.01)
-    pids = [int(open(os.path.join(wdir, f)).read()) for f in sorted(os.listdir(wdir)) if f.endswith(".pid")]
-    assert len(pids) == 2
+    pids = _children(p.pid)
+    assert len(pids) >= 2  # the two workers (and multiprocessing's resource tracker)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     t0 = time.time()

@@ -17,7 +17,7 @@ from jaxsf.loop import clock, closed_loop as sim
 from jaxsf.mpc import tasks
 from jaxsf.report import claims
 from jaxsf.surface.spline import make_bspline, surface_frame
-from jaxsf.sweep import execute as sw
+from jaxsf import sweep as sw
 from tests import np_model
 
 SEEDS = tuple(range(10))
@@ -192,7 +192,7 @@ def logged_sweep(tmp_path_factory):
     cfg = jaxsf.default_config()
     cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.8, follow_start=0.4))
     sweep = jaxsf.SweepConfig(seeds=(4,), horizons=(5,), replicas=1)
-    res = sw.run_sweep(sweep, cfg, out, strategy="bucket", chunk_steps=40, progress=False, lanes=1, mixed=True)
+    res = sw.run_sweep(sweep, cfg, out, chunk_steps=40, progress=False, vmap=False)
     return cfg, out, res
 
 
@@ -227,7 +227,7 @@ def test_replica_records_and_step_times(logged_sweep):
         assert by[(m, 0)]["est_ms"][0] > 0.0
     assert os.path.exists(os.path.join(out, "runs", "rbfn_N05_s4_r1.json"))
     one = sw.run_sweep(jaxsf.SweepConfig(seeds=(4,), horizons=(5,), models=("ground_truth", "rbfn", "quadratic")),
-                       cfg, out + "_plain", strategy="bucket", chunk_steps=40, progress=False, lanes=1, mixed=True)
+                       cfg, out + "_plain", chunk_steps=40, progress=False, vmap=False)
     for r in one.records:
         assert r["J"] == by[(r["model"], 0)]["J"] and r["J_follow"] == by[(r["model"], 0)]["J_follow"]
 

@@ -11,7 +11,8 @@ import pytest
 
 import jaxsf
 from jaxsf.loop import closed_loop as sim
-from jaxsf.sweep import execute as sw, programs as ec
+from jaxsf import sweep as sw
+from jaxsf.sweep import programs as ec
 
 jax.config.update("jax_enable_x64", True)
 
@@ -123,13 +124,13 @@ def test_no_cache_dir_is_plain_jit_and_structure_is_checked(tmp_path):
 
 
 def test_run_sweep_with_program_cache_equals_without_and_skips_tracing(tmp_path, monkeypatch):
-    """The GPU layout (one vmapped program, lanes 0): records with the disk
+    """The GPU layout (one vmapped program): records with the disk
     cache, cold and loaded, equal those without it in every field, and the
     loaded run never traces the closed loop."""
     cfg = jaxsf.default_config()
     cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.1, follow_start=0.05))
     sweep = jaxsf.SweepConfig(seeds=(0,), models=("quadratic", "rbfn"), horizons=(1, 3))
-    kw = dict(chunk_steps=5, progress=False, lanes=0, mixed=True, save_traces=False)
+    kw = dict(chunk_steps=5, progress=False, vmap=True, save_traces=False)
     ref = sw.run_sweep(sweep, cfg, str(tmp_path / "ref"), **kw)
     cache = str(tmp_path / "programs")
     cold = sw.run_sweep(sweep, cfg, str(tmp_path / "cold"), program_cache=cache, **kw)

@@ -127,7 +127,7 @@ def test_named_scopes_of_a_real_cpu_trace_sum_by_stage(tmp_path):
 def test_trace_part_prints_every_stage_of_the_run_by_run_program(tmp_path, capsys):
     from sims.profile_gpu import main
 
-    main(["trace", "--models", "quadratic", "--kkt-solver", "riccati", "--lanes", "1", "--seeds", "0",
+    main(["trace", "--models", "quadratic", "--kkt-solver", "riccati", "--run-by-run", "--seeds", "0",
           "--out", str(tmp_path)])
     out = capsys.readouterr().out
     scopes = {line.split()[2] for line in out.splitlines() if line.startswith("trace scope")}

@@ -14,7 +14,7 @@ SCRIPT = r"""
 import dataclasses, json, sys
 import jax
 import jaxsf
-from jaxsf.sweep import execute as sw
+from jaxsf import sweep as sw
 jaxsf.runtime.setup(gpu=False)
 cfg = jaxsf.default_config()
 cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, duration=0.2, follow_start=0.1))

@@ -12,7 +12,7 @@ from hypothesis import strategies as hst
 import jaxsf
 from jaxsf.loop import closed_loop as sim
 from jaxsf.surface.spline import make_bspline, surface_frame
-from jaxsf.sweep import execute as sw
+from jaxsf import sweep as sw
 from tests import drift
 
 
@@ -21,30 +21,29 @@ def _cfg(duration):
     return cfg.replace(sim=dataclasses.replace(cfg.sim, duration=duration, follow_start=duration / 2))
 
 
-def test_plan_pad_and_group():
+def test_plan_layouts():
+    """The vmapped layout: one program of every run, padded to the largest
+    horizon; run by run: the horizon buckets.  Several models share their
+    programs (kind "mixed"), one model keeps its own kind and estimator."""
     cfg = jaxsf.default_config()
     sweep = jaxsf.SweepConfig(seeds=(0, 1), models=("rbfn", "quadratic"), horizons=(1, 5, 20))
-    pad = sw.plan(sweep, cfg, "pad")
-    assert [g.static.kind for g in pad] == ["rbfn", "quadratic"]
-    assert all(g.static.horizon == 20 and len(g.keys) == 6 for g in pad)
-    assert all(g.static.cfg.estimator.model == g.static.kind for g in pad)
-    grp = sw.plan(sweep, cfg, "group")
-    assert sorted((g.static.kind, g.static.horizon) for g in grp) == sorted(
-        (m, n) for m in ("rbfn", "quadratic") for n in (1, 5, 20))
-    bkt = sw.plan(jaxsf.default_sweep(), cfg, "bucket")
-    assert sorted({(g.static.horizon, tuple(sorted({k.horizon for k in g.keys}))) for g in bkt}) == [
-        (5, (1, 2, 5)), (20, (10, 15, 20)), (30, (30,)), (40, (40,)), (50, (50,))]
-    assert len(bkt) == 15 and sum(len(g.keys) for g in bkt) == 270
+    (pad,) = sw.plan(sweep, cfg, True)
+    assert pad.static.kind == "mixed" and pad.static.horizon == 20 and len(pad.keys) == 12
+    (one,) = sw.plan(dataclasses.replace(sweep, models=("rbfn",)), cfg, True)
+    assert one.static.kind == "rbfn" and one.static.cfg.estimator.model == "rbfn" and len(one.keys) == 6
+    bkt = sw.plan(jaxsf.default_sweep(), cfg, False)
+    assert [(g.static.kind, g.static.horizon, tuple(sorted({k.horizon for k in g.keys}))) for g in bkt] == [
+        ("mixed", 5, (1, 2, 5)), ("mixed", 20, (10, 15, 20)), ("mixed", 30, (30,)), ("mixed", 40, (40,)),
+        ("mixed", 50, (50,))]
+    assert sum(len(g.keys) for g in bkt) == 270
     # a bucket pads to its largest unfinished horizon
-    part = sw.plan(jaxsf.SweepConfig(seeds=(0,), models=("quadratic",), horizons=(1, 2, 5)), cfg, "bucket",
+    part = sw.plan(jaxsf.SweepConfig(seeds=(0,), models=("quadratic",), horizons=(1, 2, 5)), cfg, False,
                    exclude=[sw.RunKey(0, "quadratic", 5)])
     assert [(g.static.horizon, len(g.keys)) for g in part] == [(2, 2)]
-    assert sw.horizon_buckets((50, 3, 7, 21, 5), "bucket") == [(3, 5), (7,), (21,), (50,)]
-    assert sw.horizon_buckets((2, 1), "pad") == [(1, 2)] and sw.horizon_buckets((2, 1), "group") == [(1,), (2,)]
-    excl = sw.plan(sweep, cfg, "pad", exclude=[sw.RunKey(0, "rbfn", 1)])
-    assert len(excl[0].keys) == 5
-    with pytest.raises(ValueError, match="strategy"):
-        sw.plan(sweep, cfg, "bogus")
+    assert sw.horizon_buckets((50, 3, 7, 21, 5), False) == [(3, 5), (7,), (21,), (50,)]
+    assert sw.horizon_buckets((2, 1), True) == [(1, 2)]
+    excl = sw.plan(sweep, cfg, True, exclude=[sw.RunKey(0, "rbfn", 1)])
+    assert len(excl[0].keys) == 11
 
 
 def _replica_keys(key, n):
@@ -53,7 +52,7 @@ def _replica_keys(key, n):
 
 @pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
 def test_batched_sweep_equals_single_runs(model):
-    """The vmapped program (the GPU layout, lanes=0), 50-step closed loops,
+    """The vmapped program (the GPU layout, vmap), 50-step closed loops,
     1 surface, 2 horizons: each run of the batch equals the run computed
     alone (a batch of one, a separate compilation) to the tolerance the
     round-off allows; limits hold at every step.
@@ -70,16 +69,16 @@ def test_batched_sweep_equals_single_runs(model):
     act) misses these bounds by orders of magnitude."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
-    (group,) = sw.plan(sweep, cfg, "pad")
+    (group,) = sw.plan(sweep, cfg, True)
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    states = sw.make_init((group,))((runs,))
-    _, (logs,) = sw.make_advance((group,), 50)((runs,), states)
+    states = sw.make_init((group,), True)((runs,))
+    _, (logs,) = sw.make_advance((group,), 50, True)((runs,), states)
     for i, key in enumerate(group.keys):
         alone = []
         for k in _replica_keys(key, 2):
             one = sw.Group(group.static, (k,))
             r1 = sw.build_runs(one, cfg, n_pad_to=1)
-            _, (log1,) = sw.make_advance((one,), 50)((r1,), sw.make_init((one,))((r1,)))
+            _, (log1,) = sw.make_advance((one,), 50, True)((r1,), sw.make_init((one,), True)((r1,)))
             alone.append(jax.tree.map(lambda a: np.asarray(a[0]), log1))
         ref, reps = alone[0], alone[1:]
         ok, steps = drift.within_replicas(np.asarray(logs.x[i]), ref.x, [r.x for r in reps])
@@ -99,7 +98,7 @@ def test_batched_sweep_equals_single_runs(model):
 
 @pytest.mark.parametrize("model", ["rbfn", "quadratic", "ground_truth"])
 def test_mapped_sweep_equals_single_runs(model):
-    """lanes=1 (lax.map, run by run), 50-step closed loops, 2 surfaces, 2
+    """Run by run (lax.map), 50-step closed loops, 2 surfaces, 2
     horizons: the one-call batch equals each run computed alone
 
     * through the same compiled program (its batch filled with copies of
@@ -120,9 +119,9 @@ def test_mapped_sweep_equals_single_runs(model):
     and limits hold at every step."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3, 4), models=(model,), horizons=(2, 5))
-    (group,) = sw.plan(sweep, cfg, "pad")
+    (group,) = sw.plan(sweep, cfg, True)
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    advance, init = sw.make_advance((group,), 50, 1), sw.make_init((group,), 1)
+    advance, init = sw.make_advance((group,), 50, False), sw.make_init((group,), False)
     _, (logs,) = advance((runs,), init((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
     frame = surface_frame(cfg.surface)
@@ -132,7 +131,7 @@ def test_mapped_sweep_equals_single_runs(model):
         same = sw.build_runs(one, cfg, n_pad_to=len(group.keys))  # the run repeated: the batch's shapes
         _, (log0,) = advance((same,), init((same,)))
         r1 = sw.build_runs(one, cfg, n_pad_to=1)
-        _, (log1,) = sw.make_advance((one,), 50, 1)((r1,), sw.make_init((one,), 1)((r1,)))
+        _, (log1,) = sw.make_advance((one,), 50, False)((r1,), sw.make_init((one,), False)((r1,)))
         log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
         np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log0.x[0]), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log0.u[0]), rtol=0, atol=1e-9)
@@ -146,7 +145,7 @@ def test_mapped_sweep_equals_single_runs(model):
 
 def test_mixed_sweep_equals_single_runs():
     """The CPU default program: all three models in one "mixed" batch (the
-    model as data, lax.switch), lanes=1, 50-step closed loops, 1 surface, 2
+    model as data, lax.switch), run by run, 50-step closed loops, 1 surface, 2
     horizons.  Every run equals the same run computed alone (through the
     same program, its batch filled with copies of itself: x and u; by the
     plain jitted mixed closed loop: x, the RBFN over its first 15 steps; see
@@ -159,10 +158,10 @@ def test_mixed_sweep_equals_single_runs():
     programs of the RBFN loop, see test_batched_sweep_equals_unbatched_program)."""
     cfg = _cfg(0.5)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=("quadratic", "rbfn", "ground_truth"), horizons=(2, 5))
-    (group,) = sw.plan(sweep, cfg, "pad", mixed=True)
+    (group,) = sw.plan(sweep, cfg, True)
     assert group.static.kind == "mixed" and len(group.keys) == 6
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    advance, init = sw.make_advance((group,), 50, 1), sw.make_init((group,), 1)
+    advance, init = sw.make_advance((group,), 50, False), sw.make_init((group,), False)
     _, (logs,) = advance((runs,), init((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 50)[1])
     frame = surface_frame(cfg.surface)
@@ -192,27 +191,27 @@ def test_mixed_sweep_equals_single_runs():
 
 
 def test_plan_and_tasks_mixed():
-    """mixed=True: one group (and one worker task) per horizon bucket holding
-    every model's runs; a mixed loop without a model index is refused."""
+    """Several models: one group (and one worker task) per horizon bucket
+    holding every model's runs; a mixed loop without a model index is
+    refused."""
     cfg = jaxsf.default_config()
     sweep = jaxsf.default_sweep()
-    groups = sw.plan(sweep, cfg, "bucket", mixed=True)
+    groups = sw.plan(sweep, cfg, False)
     assert [(g.static.kind, g.static.horizon, len(g.keys)) for g in groups] == [
         ("mixed", 5, 90), ("mixed", 20, 90), ("mixed", 30, 30), ("mixed", 40, 30), ("mixed", 50, 30)]
     assert sorted(k for g in groups for k in g.keys) == sorted(sw.all_keys(sweep))
-    tasks = sw.sweep_tasks(sweep, "bucket", mixed=True)
+    tasks = sw.sweep_tasks(sweep, False)
     assert sorted(sw.task_name(t) for t in tasks) == ["mixed_N1-2-5", "mixed_N10-15-20", "mixed_N30", "mixed_N40",
                                                         "mixed_N50"]
     assert all(t.models == sweep.models for t in tasks)
-    assert sw.default_mixed(3) and not sw.default_mixed(1)  # mixed whenever there is something to mix
     runs = sw.build_runs(groups[2], cfg, n_pad_to=1)
     assert np.asarray(runs.model).tolist() == [jaxsf.surface.models.kind_index(k.model) for k in groups[2].keys]
     bad = sim.make_run(make_bspline(0, cfg.surface), surface_frame(cfg.surface), cfg, 5)
     with pytest.raises(ValueError, match="RunParams.model"):
         sim.loop_init(groups[0].static, bad)
-    with pytest.raises(ValueError, match="mixed"):
+    with pytest.raises(ValueError, match="vmap"):
         sw.run_sweep(jaxsf.SweepConfig(seeds=(0,), models=("quadratic",), horizons=(1,)), cfg, "/nonexistent",
-                     mixed="yes")
+                     vmap="yes")
 
 
 @pytest.mark.parametrize("model,n,n_pad", [("ground_truth", 1, 5), ("rbfn", 2, 5)])
@@ -237,29 +236,28 @@ def test_padded_closed_loop_equals_unpadded(model, n, n_pad):
 
 def test_sweep_tasks_cover_every_run_once_longest_first():
     sweep = jaxsf.default_sweep()
-    for strategy, n_tasks in (("group", 27), ("pad", 3), ("bucket", 15)):
-        tasks = sw.sweep_tasks(sweep, strategy)
+    for vmap, n_tasks in ((True, 1), (False, 5)):
+        tasks = sw.sweep_tasks(sweep, vmap)
         assert len(tasks) == n_tasks and len({sw.task_name(t) for t in tasks}) == n_tasks
         keys = [k for t in tasks for k in sw.all_keys(t)]
         assert sorted(keys) == sorted(sw.all_keys(sweep))  # each run exactly once
-        assert sw.sweep_tasks(sweep, strategy) == tasks  # deterministic
-    # longest first: the three N = 50 programs lead, the N <= 5 buckets come last
-    tasks = sw.sweep_tasks(sweep, "bucket")
-    assert {t.horizons for t in tasks[:3]} <= {(50,), (10, 15, 20)}, [t.horizons for t in tasks[:3]]
-    assert {t.horizons for t in tasks[-3:]} == {(1, 2, 5)}
-    with pytest.raises(ValueError, match="strategy"):
-        sw.sweep_tasks(sweep, "spread")
+        assert sw.sweep_tasks(sweep, vmap) == tasks  # deterministic
+    # longest first: the N = 50 program leads, the N <= 5 bucket comes last
+    tasks = sw.sweep_tasks(sweep, False)
+    assert tasks[0].horizons == (50,) and tasks[-1].horizons == (1, 2, 5), [t.horizons for t in tasks]
+    one = sw.sweep_tasks(dataclasses.replace(sweep, models=("quadratic",)), False)
+    assert [sw.task_name(t) for t in one][-1] == "quadratic_N1-2-5"
 
 
 def test_cli_workers_equal_one_process_and_resume(tmp_path):
-    """``sims.sweep --workers 2`` (two processes sharing the output folder)
-    gives the records of a one-process sweep (J to 1e-12 relative), and a
-    rerun recomputes nothing."""
+    """``sims.sweep --workers 2`` (two pinned worker processes sharing the
+    output folder, one task each) gives the records of a one-process sweep
+    (J to 1e-12 relative), and a rerun recomputes nothing."""
     import subprocess
     import sys
 
-    args = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "2", "--duration", "0.2", "--follow-start", "0.1",
-            "--no-progress", "--strategy", "group", "--chunk", "10"]
+    args = ["--seeds", "0", "--models", "quadratic", "--horizons", "1", "10", "--duration", "0.2", "--follow-start", "0.1",
+            "--no-progress", "--chunk", "10"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -272,17 +270,16 @@ def test_cli_workers_equal_one_process_and_resume(tmp_path):
 
     out2, two = run(tmp_path / "two", 2)
     _, one = run(tmp_path / "one", 1)
-    assert "2 worker processes" in out2 and len(two["meta"]["workers"]) == 2
-    assert all(w["max_rss_mib"] > 50 for w in two["meta"]["workers"])  # a JAX process holds > 50 MiB
+    tasks = two["meta"]["workers"]  # one summary per task
+    assert "2 worker processes" in out2 and sorted({t["worker"] for t in tasks}) == [0, 1]
+    assert len({t["pid"] for t in tasks}) == 2 and os.getpid() not in {t["pid"] for t in tasks}
+    assert all(t["max_rss_mib"] > 50 for t in tasks)  # a JAX process holds > 50 MiB
     if hasattr(os, "sched_setaffinity"):  # each worker ran pinned to its own cores
-        from sims.sweep import worker_cpus
-        assert [w["cpus"] for w in sorted(two["meta"]["workers"], key=lambda w: w["worker"])] == \
-            [sorted(worker_cpus(i, 2)) for i in range(2)]
-    assert sorted(os.listdir(tmp_path / "two" / "workers")) == ["w0.json", "w0.log", "w0.pid", "w1.json", "w1.log",
-                                                                  "w1.pid"]  # the claims folder is gone
-    # every task (program) was run by exactly one worker, whichever claimed it first
-    ran = [(t["models"][0], tuple(t["horizons"])) for w in two["meta"]["workers"] for t in w["tasks"]]
-    assert sorted(ran) == [("quadratic", (1,)), ("quadratic", (2,))]
+        from sims.workers import worker_cpus
+        assert all(t["cpus"] == sorted(worker_cpus(t["worker"], 2)) for t in tasks)
+    assert not os.path.exists(tmp_path / "two" / "workers")
+    # every task (program) was run by exactly one worker
+    assert sorted((t["models"][0], tuple(t["horizons"])) for t in tasks) == [("quadratic", (1,)), ("quadratic", (10,))]
     j1 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in one["runs"]}
     j2 = {(r["model"], r["horizon"], r["seed"]): r["J"] for r in two["runs"]}
     assert j1.keys() == j2.keys() and len(j1) == 2
@@ -301,9 +298,9 @@ def test_batched_sweep_equals_unbatched_program(model):
     between the two programs flip one after ~15 steps; see the issue notes.)"""
     cfg = _cfg(0.3)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
-    (group,) = sw.plan(sweep, cfg, "pad")
+    (group,) = sw.plan(sweep, cfg, True)
     runs = sw.build_runs(group, cfg, n_pad_to=1)
-    _, (logs,) = sw.make_advance((group,), 30)((runs,), sw.make_init((group,))((runs,)))
+    _, (logs,) = sw.make_advance((group,), 30)((runs,), sw.make_init((group,), True)((runs,)))
     single = jax.jit(lambda r: sim.closed_loop(group.static, r, 30)[1])
     frame = surface_frame(cfg.surface)
     for i, key in enumerate(group.keys):
@@ -370,8 +367,8 @@ def test_death_while_writing_a_checkpoint_then_resume(tmp_path, monkeypatch):
                 raise Killed  # the temporary file is on disk, the rename never happens
         return real_replace(src, dst)
 
-    monkeypatch.setattr(sw.os, "replace", dying_replace)
-    monkeypatch.setattr(sw.os, "unlink", lambda p: None)  # a killed process cleans nothing up
+    monkeypatch.setattr(os, "replace", dying_replace)
+    monkeypatch.setattr(os, "unlink", lambda p: None)  # a killed process cleans nothing up
     with pytest.raises(Killed):
         sw.run_sweep(sweep, cfg, out, chunk_steps=5, progress=False)
     monkeypatch.undo()
@@ -390,11 +387,11 @@ def test_host_summaries_equal_per_run_summaries_and_chunk_times(tmp_path):
     reports one wall time per chunk after the first."""
     cfg = _cfg(0.15)
     sweep = jaxsf.SweepConfig(seeds=(0, 2), models=("quadratic",), horizons=(1, 3))
-    (group,) = sw.plan(sweep, cfg, "pad")
+    (group,) = sw.plan(sweep, cfg, True)
     runs = sw.build_runs(group, cfg, n_pad_to=1)
     assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(runs))
     np.testing.assert_array_equal(np.asarray(runs.horizon), [k.horizon for k in group.keys])
-    _, (logs,) = sw.make_advance((group,), 15, lanes=1)((runs,), sw.make_init((group,), 1)((runs,)))
+    _, (logs,) = sw.make_advance((group,), 15, False)((runs,), sw.make_init((group,), False)((runs,)))
     logs = jax.tree.map(np.asarray, logs)
     batch = sw.summarize_on_host(logs, cfg.sim.follow_step)
     for i in range(len(group.keys)):
@@ -469,11 +466,11 @@ def test_pick_task_splits_the_cpu_buckets_evenly():
     choices give the even split {N50, N40} / {N10-20, N30, N<=5} that
     longest-first misses; a lone task or a too-large search falls back to the
     longest; the estimates are those sweep_tasks orders by."""
-    from jaxsf.sweep.execute import pick_task, sweep_tasks, task_cost, task_name
-
     from jaxsf.config import SweepConfig
+    from jaxsf.sweep import sweep_tasks, task_cost, task_name
+    from sims.workers import pick_task
 
-    tasks = sweep_tasks(SweepConfig(), "bucket", mixed=True)
+    tasks = sweep_tasks(SweepConfig(), False)
     est = {task_name(t): task_cost(t) for t in tasks}
     assert list(est) == ["mixed_N50", "mixed_N10-15-20", "mixed_N40", "mixed_N30", "mixed_N1-2-5"]
     assert sorted(est.values(), reverse=True) == list(est.values())

@@ -1,7 +1,7 @@
 """Results tables, the paper's claims, and figures (Figs. 4-6, per-run traces).
 
 Everything here works on plain run records (dicts, see
-:func:`jaxsf.sweep.execute.run_record`) and numpy arrays; figures use matplotlib's
+:func:`jaxsf.sweep.store.run_record`) and numpy arrays; figures use matplotlib's
 headless Agg backend.
 """
 from __future__ import annotations

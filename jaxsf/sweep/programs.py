@@ -46,6 +46,8 @@ from typing import Any, Callable, List, NamedTuple, Optional
 import jax
 import numpy as np
 
+from jaxsf.sweep.store import atomic_write_bytes
+
 _MAGIC = b"jaxsf-export-1\n"
 _TRITON = "__gpu$xla.gpu.triton"
 
@@ -161,8 +163,6 @@ def _read(path: str):
 
 
 def _write(path: str, exported, in_tree, out_tree) -> None:
-    from jaxsf.sweep.execute import atomic_write_bytes  # lazy: jaxsf.sweep.execute imports this module
-
     buf = io.BytesIO()
     buf.write(_MAGIC)
     pickle.dump((in_tree, out_tree), buf)
