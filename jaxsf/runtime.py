@@ -38,7 +38,7 @@ so for the test session):
 from __future__ import annotations
 
 import os
-from typing import Iterable, Optional
+from typing import Dict, Iterable, Optional
 
 # The XLA:CPU flags (name, value) and the jaxlib (major, minor) versions checked to know them.
 CPU_FLAGS = (("xla_cpu_experimental_ynn_fusion_type", ""), ("xla_cpu_use_fusion_emitters", "false"))
@@ -116,3 +116,12 @@ def require_x64() -> None:
     if not jax.config.read("jax_enable_x64"):
         raise ValueError("jaxsf computes in float64: call jaxsf.runtime.setup() (or set JAX_ENABLE_X64=1) "
                          "before the first JAX computation")
+
+
+def device_memory() -> Dict[str, int]:
+    """{"peak_bytes_in_use", "bytes_limit"} of the first JAX device, as its
+    allocator reports them (GPU); {} where it reports none (CPU)."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    return {k: int(stats[k]) for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}

@@ -25,7 +25,7 @@ def _runs(path):
 
 def main(argv=None):
     from jaxsf.config import RobotConfig
-    from jaxsf.report import tables as report
+    from jaxsf.report import figures, tables
 
     p = argparse.ArgumentParser(prog="python -m sims.compare_plants", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -35,15 +35,15 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     limits = RobotConfig().torque_limits
-    rows = report.plant_comparison(_runs(a.ideal), _runs(a.dynamic), limits,
+    rows = tables.plant_comparison(_runs(a.ideal), _runs(a.dynamic), limits,
                                    _runs(a.reference) if a.reference else None)
     print(f"torque limits [N m]: {list(limits)}")
-    print(report.plant_comparison_table(rows))
+    print(tables.plant_comparison_table(rows))
     if a.out:
-        report.ensure_dir(a.out)
+        os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, "plants.json"), "w") as f:
             json.dump(dict(torque_limits=list(limits), rows=rows), f, indent=1)
-        report.fig_plants(rows, limits, os.path.join(a.out, "plants.png"))
+        figures.fig_plants(rows, limits, os.path.join(a.out, "plants.png"))
         print(f"wrote {a.out}/plants.json, plants.png")
     return 0
 

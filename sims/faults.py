@@ -181,7 +181,6 @@ def main(argv=None):
     runtime.setup()
     args = _parse(sys.argv[1:] if argv is None else argv)
     import jaxsf
-    from jaxsf.report import tables as report
     from jaxsf.sweep.execute import atomic_write_bytes
 
     try:
@@ -203,7 +202,7 @@ def main(argv=None):
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    report.ensure_dir(args.out)
+    os.makedirs(args.out, exist_ok=True)
     rows = []
     for label in args.estimator:
         if label == "gated" and args.model == "ground_truth":

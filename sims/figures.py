@@ -49,12 +49,12 @@ def figure_workers(requested: Optional[int] = None) -> int:
 
 
 def fig4(cfg, key, log, path: str) -> None:
-    """Fig. 4 of run ``key`` (jaxsf.report.tables.fig4): its surface and the task
+    """Fig. 4 of run ``key`` (jaxsf.report.figures.fig4): its surface and the task
     frame's path computed from the logged states ``log.x``."""
     import jax
     import jax.numpy as jnp
 
-    from jaxsf.report import tables as report
+    from jaxsf.report import figures
     from jaxsf.robot import kinematics
     from jaxsf.surface.spline import bspline_height, make_bspline, surface_frame
     from jaxsf.sweep import on_host
@@ -68,7 +68,7 @@ def fig4(cfg, key, log, path: str) -> None:
             jnp.asarray(log.x))
         h = jax.jit(lambda x, y: jax.vmap(bspline_height, (None, 0, 0))(sp, x.reshape(-1), y.reshape(-1))
                     .reshape(x.shape))
-        report.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
+        figures.fig4(lambda x, y: np.asarray(h(jnp.asarray(x), jnp.asarray(y))), np.asarray(P), path,
                     title=f"surface {key.seed} and the task-frame path ({key.name})")
 
 
@@ -78,15 +78,15 @@ def sweep_figures(out: str, records, timing, cfg, key, log) -> List[Job]:
     may be None) and, when ``log`` (run ``key``'s StepLog) is not None,
     fig4.png and trace_<key>.png.  Fig. 4 first: the longest (it compiles
     two small functions), so it starts first in a pool."""
-    from jaxsf.report import tables as report
+    from jaxsf.report import figures
 
     jobs = []
     if log is not None:
         jobs.append((fig4, (cfg, key, log, os.path.join(out, "fig4.png")), {}))
-    jobs += [(report.fig5, (records, os.path.join(out, "fig5.png")), dict(follow_start=cfg.sim.follow_start)),
-             (report.fig6, (timing, os.path.join(out, "fig6.png")), {})]
+    jobs += [(figures.fig5, (records, os.path.join(out, "fig5.png")), dict(follow_start=cfg.sim.follow_start)),
+             (figures.fig6, (timing, os.path.join(out, "fig6.png")), {})]
     if log is not None:
-        jobs.append((report.trace_figure, (log, os.path.join(out, f"trace_{key.name}.png")),
+        jobs.append((figures.trace_figure, (log, os.path.join(out, f"trace_{key.name}.png")),
                      dict(title=key.name, u_max=cfg.robot.u_max, qd_max=cfg.robot.qd_max, dt=cfg.sim.dt,
                           follow_start=cfg.sim.follow_start)))
     return jobs
@@ -94,7 +94,7 @@ def sweep_figures(out: str, records, timing, cfg, key, log) -> List[Job]:
 
 def _warm() -> None:
     """Initializer of a pool process: CPU-only JAX, and the imports the jobs
-    need (matplotlib with Agg, jaxsf.report.tables and what :func:`fig4` uses), paid
+    need (matplotlib with Agg, jaxsf.report.figures and what :func:`fig4` uses), paid
     while the sweep computes.  The process ignores Ctrl-C (the sweep's
     process shuts the pool down; the terminal's SIGINT reaches the whole
     process group), exits when the sweep's process is gone, even SIGKILLed
@@ -129,7 +129,7 @@ def _warm() -> None:
     from mpl_toolkits import mplot3d  # noqa: F401  (Fig. 4's 3-D axes)
 
     from jaxsf import runtime  # noqa: F401
-    from jaxsf.report import tables as report
+    from jaxsf.report import figures
     from jaxsf.robot import kinematics
     from jaxsf.surface import spline as surfaces
     from jaxsf import sweep

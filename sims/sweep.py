@@ -161,13 +161,14 @@ def one_sweep(args, cfg, sweep, out):
 def _one_sweep(args, cfg, sweep, out, figures):
     import jax
 
-    from jaxsf.report import claims, tables as report
+    from jaxsf import runtime
+    from jaxsf.report import claims, tables
     from jaxsf.sweep import (RunKey, RunStore, all_keys, atomic_write_bytes, atomic_write_json, config_fingerprint,
                              default_vmap, run_sweep, sweep_tasks)
     from sims import workers as pool
     from sims.figures import sweep_figures
 
-    report.ensure_dir(out)
+    os.makedirs(out, exist_ok=True)
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
     print(f"sweep: {len(sweep.seeds)} surfaces x {len(sweep.models)} models x {len(sweep.horizons)} horizons = "
           f"{len(sweep.seeds) * len(sweep.models) * len(sweep.horizons)} runs, {cfg.sim.n_steps} steps each, "
@@ -202,7 +203,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
             "vmap": vmap, "plant": plant, "amplitude": cfg.surface.amplitude,
             "n_steps": cfg.sim.n_steps, "kkt_solver": cfg.mpc.kkt_solver, "ls_batch": cfg.mpc.ls_batch,
             "host_max_rss_mib": max([pool.max_rss_mib()] + [w["max_rss_mib"] for w in workers]),
-            **{f"device_{k}": v for k, v in report.device_memory().items()}}
+            **{f"device_{k}": v for k, v in runtime.device_memory().items()}}
     # With workers the programs ran in the workers: peak device memory is the
     # largest of any process's (each process has its own allocations).
     peaks = [w.get("device_peak_bytes_in_use") for w in workers] + [meta.get("device_peak_bytes_in_use")]
@@ -216,7 +217,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
                 if res.chunk_s else ""))
           + f"; peak host memory per process {meta['host_max_rss_mib']:.0f} MiB)"
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
-    atomic_write_bytes(os.path.join(out, "results.csv"), report.results_csv(records).encode())
+    atomic_write_bytes(os.path.join(out, "results.csv"), tables.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
     timing = claims.timing_from_records(records, _machine())
     fatrop = load_fatrop(args.bench)

@@ -104,7 +104,7 @@ def _init_worker(cpus, compile_cache: str, parent: int) -> None:
 
 
 def _run_task(task, cfg, out: str, checkpoint: str, kwargs: Dict) -> Dict:
-    from jaxsf.report import tables
+    from jaxsf import runtime
     from jaxsf.sweep import run_sweep
 
     res = run_sweep(task, cfg, out, vmap=False, progress=False, checkpoint=checkpoint, **kwargs)
@@ -112,7 +112,7 @@ def _run_task(task, cfg, out: str, checkpoint: str, kwargs: Dict) -> Dict:
             "wall_s": res.wall_s, "first_call_s": res.compile_s, "problems": res.problems,
             "pid": os.getpid(), "max_rss_mib": max_rss_mib(),
             "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else None,
-            "device_peak_bytes_in_use": tables.device_memory().get("peak_bytes_in_use")}
+            "device_peak_bytes_in_use": runtime.device_memory().get("peak_bytes_in_use")}
 
 
 def run_pool(tasks: List, cfg, out: str, n: int, *, pin: bool = True, compile_cache: str = "",

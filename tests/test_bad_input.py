@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from jaxsf import config as C
 from jaxsf.loop import faults as F
-from jaxsf.report import tables as report
+from jaxsf.report import tables
 from jaxsf import sweep as sw
 from jaxsf.sweep import store
 
@@ -101,7 +101,7 @@ def _number(v):
 def _usable(rec):
     """A record that passed validation has the types run_record writes, and
     the report consumes it without error."""
-    report.results_csv([rec])
+    tables.results_csv([rec])
     for f in ("J", "J_follow"):
         assert _number(rec[f]) and math.isfinite(rec[f]) and rec[f] >= 0, f
     for f in ("seed", "horizon", "replica", "fallbacks", "max_iterations"):

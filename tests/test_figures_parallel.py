@@ -40,11 +40,11 @@ def _records():
 
 
 def _jobs(out):
-    from jaxsf.report import tables as report
+    from jaxsf.report import figures
 
     timing = {"mpc": {"rbfn": {1: {"median_ms": 1.0, "p95_ms": 2.0}, 5: {"median_ms": 3.0, "p95_ms": 4.0}}}}
-    return [(report.fig5, (_records(), os.path.join(out, "fig5.png")), {}),
-            (report.fig6, (timing, os.path.join(out, "fig6.png")), {})]
+    return [(figures.fig5, (_records(), os.path.join(out, "fig5.png")), {}),
+            (figures.fig6, (timing, os.path.join(out, "fig6.png")), {})]
 
 
 def test_cli_figures_in_processes_equal_those_drawn_in_process(tmp_path):

@@ -1,7 +1,7 @@
 """Figures of jaxsf.report.tables: what they evaluate and that they are written."""
 import numpy as np
 
-from jaxsf.report import tables as report
+from jaxsf.report import figures
 
 
 def test_fig4_evaluates_the_surface_in_two_vectorised_calls(tmp_path):
@@ -17,6 +17,6 @@ def test_fig4_evaluates_the_surface_in_two_vectorised_calls(tmp_path):
 
     path_xy = np.stack([np.full(50, 0.7), np.linspace(-0.5, 0.5, 50), np.zeros(50)], axis=1)
     out = tmp_path / "fig4.png"
-    report.fig4(height, path_xy, str(out), title="t")
+    figures.fig4(height, path_xy, str(out), title="t")
     assert calls == [(201, 121), (50,)]
     assert out.stat().st_size > 10_000

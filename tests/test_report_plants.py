@@ -1,10 +1,10 @@
-"""report.plant_comparison: matching of runs, ratios, peak torques; the CLI end to end."""
+"""tables.plant_comparison: matching of runs, ratios, peak torques; the CLI end to end."""
 import json
 
 import numpy as np
 import pytest
 
-from jaxsf.report import tables as report
+from jaxsf.report import tables
 from sims import compare_plants
 
 LIMITS = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)
@@ -29,7 +29,7 @@ def _runs(rng):
 def test_ratios_and_peaks_against_a_direct_computation():
     rng = np.random.default_rng(0)
     ideal, dyn, ref = _runs(rng)
-    rows = report.plant_comparison(ideal[::-1], dyn, LIMITS, ref)  # order of records must not matter
+    rows = tables.plant_comparison(ideal[::-1], dyn, LIMITS, ref)  # order of records must not matter
     assert [(r["model"], r["horizon"]) for r in rows] == [("quadratic", 1), ("quadratic", 20), ("rbfn", 1), ("rbfn", 20)]
     for r in rows:
         d = [x for x in dyn if (x["model"], x["horizon"]) == (r["model"], r["horizon"])]
@@ -41,13 +41,13 @@ def test_ratios_and_peaks_against_a_direct_computation():
         peak = np.max([x["peak_torque"] for x in d], axis=0)
         np.testing.assert_array_equal(r["peak_torque"], peak)
         assert r["peak_torque_fraction"] == pytest.approx(np.max(peak / np.asarray(LIMITS)), rel=1e-12)
-    assert "dyn/ideal" in report.plant_comparison_table(rows)
+    assert "dyn/ideal" in tables.plant_comparison_table(rows)
 
 
 def test_unmatched_runs_are_left_out_and_missing_torques_are_nan_safe():
     ideal = [_rec("rbfn", 5, 0, 1.0), _rec("rbfn", 5, 1, 2.0), _rec("rbfn", 10, 0, 1.0)]
     dyn = [_rec("rbfn", 5, 0, 3.0, [1.0, None, 2.0, 0.0, 0.0, 0.0])]
-    (row,) = report.plant_comparison(ideal, dyn, LIMITS)
+    (row,) = tables.plant_comparison(ideal, dyn, LIMITS)
     assert row["n_runs"] == 1 and row["dyn_over_ideal_median"] == 3.0
     assert np.isnan(row["peak_torque"][1]) and row["peak_torque"][2] == 2.0
     assert "J_reference_median" not in row
