@@ -29,7 +29,7 @@ import numpy as np
 from sims.common import add_set_option, add_solver_options, apply_sets, apply_solver_options
 
 
-def _parse(argv):
+def parse(argv):
     from jaxsf.config import HORIZONS, MODEL_KINDS
 
     p = argparse.ArgumentParser(prog="python -m sims.sweep", description=__doc__,
@@ -277,7 +277,7 @@ def program_cache_dir():
 
 
 def main(argv=None):
-    args = _parse(sys.argv[1:] if argv is None else argv)
+    args = parse(sys.argv[1:] if argv is None else argv)
     from jaxsf import runtime
 
     # One XLA CPU device per core, so a one-process CPU sweep shards its runs

@@ -140,12 +140,12 @@ def test_figure_workers_default_follows_backend_and_cores(monkeypatch, backend, 
 
 
 def test_figure_workers_option():
-    from sims.sweep import _parse
+    from sims.sweep import parse
 
-    assert _parse([]).figure_workers is None
-    assert _parse(["--figure-workers", "0"]).figure_workers == 0
+    assert parse([]).figure_workers is None
+    assert parse(["--figure-workers", "0"]).figure_workers == 0
     with pytest.raises(SystemExit):
-        _parse(["--figure-workers", "-1"])
+        parse(["--figure-workers", "-1"])
     with pytest.raises(ValueError, match=">= 0"):
         figure_workers(-1)
 

@@ -76,12 +76,6 @@ MODES = ("ideal", "dynamic")
 FEEDFORWARDS = ("reference", "measured")
 
 
-def _mjx():
-    from mujoco import mjx
-
-    return mjx
-
-
 class MjxPlantParams(NamedTuple):
     """Traced parameters of the dynamic plant (all (6,)).
 
@@ -129,7 +123,7 @@ def plant_model(robot: RobotConfig = RobotConfig(), timestep: float = 0.002):
     assert np.all(m.dof_damping == 0) and np.all(m.dof_armature == 0)
     # Concrete arrays even when first called inside a trace (the cache outlives it).
     with jax.ensure_compile_time_eval():
-        return m, _mjx().put_model(m)
+        return m, mjx_scene.mjx_module().put_model(m)
 
 
 def mass_matrix(robot: RobotConfig, q) -> np.ndarray:
@@ -145,7 +139,7 @@ def mass_matrix(robot: RobotConfig, q) -> np.ndarray:
 
 def inverse_dynamics(robot: RobotConfig, q, qd, qdd):
     """tau (6,) = M(q) qdd + c(q, qd) by ``mjx.inverse`` (gravity included)."""
-    mjx = _mjx()
+    mjx = mjx_scene.mjx_module()
     _, mx = plant_model(robot)
     d = mjx.make_data(mx).replace(qpos=q, qvel=qd, qacc=qdd)
     return mjx.inverse(mx, d).qfrc_inverse
@@ -165,7 +159,7 @@ def make_plant(mode: str, robot: RobotConfig = RobotConfig(), n_sub: int = DEFAU
         raise ValueError(f"feedforward must be one of {FEEDFORWARDS}, got {feedforward!r}")
     if not (isinstance(n_sub, int) and n_sub >= 1):
         raise ValueError(f"n_sub must be an int >= 1, got {n_sub!r}")
-    mjx = _mjx()
+    mjx = mjx_scene.mjx_module()
 
     def torque(mx, d, q, qd, q_ref, qd_ref, u, p):
         """Commanded torque from the measured state's Data ``d`` (positions and

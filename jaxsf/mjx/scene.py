@@ -48,7 +48,8 @@ import numpy as np
 from jaxsf.config import RobotConfig, ToolConfig
 from jaxsf.surface.spline import BSpline, SurfaceFrame, bspline_height
 
-def _mjx():
+
+def mjx_module():
     """``mujoco.mjx``, imported on first use (it costs seconds and is not
     needed for the C MuJoCo side)."""
     from mujoco import mjx
@@ -226,7 +227,7 @@ def load_model(xml: str) -> mujoco.MjModel:
 def load_mjx(xml: str):
     """(MjModel, mjx.Model) of an MJCF string; the MJX model via ``mjx.put_model``."""
     m = load_model(xml)
-    return m, _mjx().put_model(m)
+    return m, mjx_module().put_model(m)
 
 
 def surface_geomgroup() -> tuple:
@@ -243,7 +244,7 @@ def _poses(xpos, xmat):
 
 def mjx_kinematics(mjx_model, q):
     """MJX ``Data`` after ``mjx.kinematics`` at joint angles ``q`` (6,) (qvel 0)."""
-    mjx = _mjx()
+    mjx = mjx_module()
     d = mjx.make_data(mjx_model)
     return mjx.kinematics(mjx_model, d.replace(qpos=jnp.asarray(q, dtype=d.qpos.dtype)))
 
@@ -272,7 +273,7 @@ def ray_mjx(mjx_model, mjx_data, origins, direction, geomgroup: Sequence[int] | 
     (n, 3) to the nearest surface mesh (``mjx.ray``, surfaces only by default);
     -1 where nothing is hit.  ``mjx_data`` must hold kinematics (geom poses)."""
     group = surface_geomgroup() if geomgroup is None else tuple(geomgroup)
-    ray = _mjx().ray
+    ray = mjx_module().ray
     dist, _ = jax.vmap(lambda o: ray(mjx_model, mjx_data, o, direction, geomgroup=group))(origins)
     return dist
 

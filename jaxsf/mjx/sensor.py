@@ -92,7 +92,7 @@ def ray_scene(splines: Sequence[BSpline], resolution: float = RESOLUTION,
     dc = mujoco.MjData(m)
     mujoco.mj_kinematics(m, dc)
     with jax.ensure_compile_time_eval():
-        d = mjx_scene._mjx().make_data(mx)
+        d = mjx_scene.mjx_module().make_data(mx)
         d = d.replace(geom_xpos=jnp.asarray(dc.geom_xpos), geom_xmat=jnp.asarray(dc.geom_xmat).reshape(d.geom_xmat.shape))
     ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, s.name) for s in meshes])
     return RayScene(mx, d, ids, dc.geom_xpos[ids].copy(), dc.geom_xmat.reshape(-1, 3, 3)[ids].copy(),
