@@ -4,7 +4,9 @@ Every dataclass validates itself at construction and raises a ``ValueError``
 that names the offending field and its allowed range.  Configuration objects
 are hashable, so they can be passed as *static* arguments to jitted
 functions; everything that must be traced (surface coefficients, weights,
-states) lives in array pytrees built from them (see :mod:`jaxsf.params`).
+states) lives in array pytrees built from them (e.g.
+:class:`jaxsf.loop.closed_loop.RunParams`).  The field validators are in
+:mod:`jaxsf.validate`.
 """
 from __future__ import annotations
 
@@ -13,50 +15,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Tuple
 
+from jaxsf import validate
+
 MODEL_KINDS = ("quadratic", "rbfn", "ground_truth")
 HORIZONS = (1, 2, 5, 10, 15, 20, 30, 40, 50)
-
-
-def _finite(name: str, value: float) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    try:
-        ok = ok and math.isfinite(value)
-    except OverflowError:  # an int beyond the float range
-        ok = False
-    if not ok:
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-
-
-def _positive(name: str, value: float, *, strict: bool = True, upper: float = math.inf) -> None:
-    _finite(name, value)
-    ok = (value > 0 if strict else value >= 0) and value <= upper
-    if not ok:
-        lo = "(0" if strict else "[0"
-        raise ValueError(f"{name} must be in {lo}, {upper}], got {value!r}")
-
-
-def _tuple_of(name: str, values, n: int | None = None) -> Tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in values)
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"{name} must be a sequence of numbers, got {values!r}") from exc
-    if n is not None and len(values) != n:
-        raise ValueError(f"{name} must have length {n}, got {len(values)}")
-    for i, v in enumerate(values):
-        _finite(f"{name}[{i}]", v)
-    return values
-
-
-def _int_in(name: str, value, lo: int, hi: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
-        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
-
-
-def _seq(name: str, values) -> tuple:
-    try:
-        return tuple(values)
-    except TypeError as exc:
-        raise ValueError(f"{name} must be a sequence, got {values!r}") from exc
 
 
 def _set(obj, name, value):
@@ -80,18 +42,17 @@ class RobotConfig:
 
     def __post_init__(self):
         for name in ("d", "a", "alpha", "masses", "torque_limits", "q_seed"):
-            _set(self, name, _tuple_of(name, getattr(self, name), 6))
-        _finite("q_min", self.q_min)
-        _finite("q_max", self.q_max)
+            _set(self, name, validate.tuple_of(name, getattr(self, name), 6))
+        validate.finite("q_min", self.q_min)
+        validate.finite("q_max", self.q_max)
         if not self.q_min < self.q_max:
             raise ValueError(f"q_min must be < q_max, got [{self.q_min}, {self.q_max}]")
-        _positive("qd_max", self.qd_max)
-        _positive("u_max", self.u_max)
+        validate.positive("qd_max", self.qd_max)
+        validate.positive("u_max", self.u_max)
         for i, m in enumerate(self.masses):
-            _positive(f"masses[{i}]", m)
+            validate.positive(f"masses[{i}]", m)
         for i, t in enumerate(self.torque_limits):
-            if not t > 0:
-                raise ValueError(f"torque_limits[{i}] must be in (0, inf], got {t}")
+            validate.positive(f"torque_limits[{i}]", t)
 
 
 @dataclass(frozen=True)
@@ -106,14 +67,14 @@ class ToolConfig:
     noise_sigma: float = 0.0  # m, Gaussian range noise (0: none)
 
     def __post_init__(self):
-        _finite("task_offset", self.task_offset)
-        _set(self, "beam_x", _tuple_of("beam_x", self.beam_x))
+        validate.finite("task_offset", self.task_offset)
+        _set(self, "beam_x", validate.tuple_of("beam_x", self.beam_x))
         if len(self.beam_x) < 1:
             raise ValueError("beam_x must hold at least one beam")
-        _finite("beam_y", self.beam_y)
-        _finite("beam_z", self.beam_z)
-        _positive("laser_range", self.laser_range, upper=10.0)
-        _positive("noise_sigma", self.noise_sigma, strict=False, upper=1.0)
+        validate.finite("beam_y", self.beam_y)
+        validate.finite("beam_z", self.beam_z)
+        validate.positive("laser_range", self.laser_range, upper=10.0)
+        validate.positive("noise_sigma", self.noise_sigma, strict=False, upper=1.0)
 
     @property
     def n_beams(self) -> int:
@@ -138,14 +99,14 @@ class SurfaceConfig:
     frame_translation: Tuple[float, ...] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
-        _positive("h", self.h, upper=10.0)
-        _finite("x0", self.x0)
-        _finite("y0", self.y0)
-        _int_in("nx", self.nx, 1, 1000)
-        _int_in("ny", self.ny, 1, 1000)
-        _positive("amplitude", self.amplitude, strict=False, upper=1.0)
-        _set(self, "frame_rotation", _tuple_of("frame_rotation", self.frame_rotation, 9))
-        _set(self, "frame_translation", _tuple_of("frame_translation", self.frame_translation, 3))
+        validate.positive("h", self.h, upper=10.0)
+        validate.finite("x0", self.x0)
+        validate.finite("y0", self.y0)
+        validate.int_in("nx", self.nx, 1, 1000)
+        validate.int_in("ny", self.ny, 1, 1000)
+        validate.positive("amplitude", self.amplitude, strict=False, upper=1.0)
+        _set(self, "frame_rotation", validate.tuple_of("frame_rotation", self.frame_rotation, 9))
+        _set(self, "frame_translation", validate.tuple_of("frame_translation", self.frame_translation, 3))
         r = [self.frame_rotation[3 * i:3 * i + 3] for i in range(3)]
         for i in range(3):
             for j in range(3):
@@ -169,12 +130,12 @@ class TaskConfig:
     v_ref: float = 0.25  # m/s, e_5
 
     def __post_init__(self):
-        _set(self, "weights", _tuple_of("weights", self.weights, 5))
+        _set(self, "weights", validate.tuple_of("weights", self.weights, 5))
         for i, w in enumerate(self.weights):
-            _positive(f"weights[{i}]", w, strict=False, upper=1e12)
-        _positive("lam", self.lam, strict=False, upper=1e6)
-        _finite("x_ref", self.x_ref)
-        _finite("v_ref", self.v_ref)
+            validate.positive(f"weights[{i}]", w, strict=False, upper=1e12)
+        validate.positive("lam", self.lam, strict=False, upper=1e6)
+        validate.finite("x_ref", self.x_ref)
+        validate.finite("v_ref", self.v_ref)
 
 
 KKT_SOLVERS = ("riccati", "fused")
@@ -214,20 +175,18 @@ class MPCConfig:
     ls_batch: int = 1
 
     def __post_init__(self):
-        _int_in("horizon", self.horizon, 1, 10000)
-        if not isinstance(self.kkt_solver, str) or self.kkt_solver not in KKT_SOLVERS:
-            raise ValueError(f"kkt_solver must be one of {KKT_SOLVERS}, got {self.kkt_solver!r}")
-        _int_in("num_warps", self.num_warps, 1, 8)
-        if self.num_warps not in (1, 2, 4, 8):  # an int by now: Triton takes powers of two
-            raise ValueError(f"num_warps must be one of (1, 2, 4, 8), got {self.num_warps!r}")
-        _positive("dt", self.dt, upper=10.0)
-        _positive("tol", self.tol, upper=1.0)
-        _positive("obj_scale", self.obj_scale, upper=1e12)
-        _int_in("max_iter", self.max_iter, 1, 100000)
-        _int_in("max_ls", self.max_ls, 1, 60)
-        _int_in("ls_batch", self.ls_batch, 1, self.max_ls)
-        _positive("mu_init", self.mu_init, upper=1e3)
-        _positive("mu_cold", self.mu_cold, upper=1e3)
+        validate.int_in("horizon", self.horizon, 1, 10000)
+        validate.one_of("kkt_solver", self.kkt_solver, KKT_SOLVERS)
+        validate.int_in("num_warps", self.num_warps, 1, 8)
+        validate.one_of("num_warps", self.num_warps, (1, 2, 4, 8))  # Triton takes powers of two
+        validate.positive("dt", self.dt, upper=10.0)
+        validate.positive("tol", self.tol, upper=1.0)
+        validate.positive("obj_scale", self.obj_scale, upper=1e12)
+        validate.int_in("max_iter", self.max_iter, 1, 100000)
+        validate.int_in("max_ls", self.max_ls, 1, 60)
+        validate.int_in("ls_batch", self.ls_batch, 1, self.max_ls)
+        validate.positive("mu_init", self.mu_init, upper=1e3)
+        validate.positive("mu_cold", self.mu_cold, upper=1e3)
 
 
 @dataclass(frozen=True)
@@ -250,19 +209,17 @@ class EstimatorConfig:
     rbfn_restart: bool = True
     # RBFN: floor of the LM damping scale, relative to the largest diagonal
     # entry of J^T J: every variable is damped by at least
-    # lam * lm_scale_floor * max_j (J^T J)_jj (jaxsf.sensing.estimator._scale).
-    # Default 1e-12 (pure Marquardt scaling): a Gaussian with a small weight a_i
-    # has small eps_i and c_i columns, is barely damped in those units, and
-    # takes O(1) scaled steps driven by a gradient of round-off size; with
-    # 10 warm-started trials per step the closed loop amplifies a 1e-9 rad
-    # start difference (a replica, docs/scenario.md) into J_follow differing by up to 4x
-    # (N = 20).  A floor of 1e-3 damps such weak directions: measured on
-    # seeds 0..4 with 5 replicas (CPU), the largest replica spread of J_follow
-    # drops from 75 % to 3 % at N = 20, 43 % to 10 % at N = 10 and 27 % to
-    # 8 % at N = 50, at the same median J_follow and cost per step.  It does
-    # not remove the sensitivity (the warm-started chain still amplifies), and
-    # the minimiser of eq. 6 is unchanged: only the path to it, and so the
-    # 10-trial estimate, changes.
+    # lam * lm_scale_floor * max_j (J^T J)_jj (jaxsf.sensing.fit._scale).
+    # Default 1e-12 (pure Marquardt scaling, the paper's method): a Gaussian
+    # with a small weight a_i has small eps_i and c_i columns, is barely damped
+    # in those units, and takes O(1) scaled steps driven by a gradient of
+    # round-off size; with 10 warm-started trials per step the closed loop
+    # amplifies a 1e-9 rad start difference (a replica, docs/scenario.md) into
+    # J_follow differing by a factor of several.  A floor of 1e-3 damps such
+    # weak directions, so replicas spread far less at the same median
+    # J_follow and cost per step.  It does not remove the sensitivity (the
+    # warm-started chain still amplifies), and the minimiser of eq. 6 is
+    # unchanged: only the path to it, and so the 10-trial estimate, changes.
     lm_scale_floor: float = 1e-12
     # Outlier gate (jaxsf.sensing.estimator.gate_scan): a new point whose residual
     # against the current estimate exceeds max(gate_k * robust scale,
@@ -273,27 +230,24 @@ class EstimatorConfig:
     gate_floor: float = 0.005  # m, smallest gate half-width
 
     def __post_init__(self):
-        if not isinstance(self.model, str) or self.model not in MODEL_KINDS:
-            raise ValueError(f"model must be one of {MODEL_KINDS}, got {self.model!r}")
-        _int_in("buffer_len", self.buffer_len, 1, 100000)
-        _int_in("n_rbf", self.n_rbf, 1, 100)
-        _positive("mu_quad", self.mu_quad, strict=False, upper=1e6)
-        _positive("mu_rbf", self.mu_rbf, strict=False, upper=1e6)
-        _int_in("max_iter", self.max_iter, 1, 1000)
-        _positive("eps_init", self.eps_init, upper=1e4)
-        _positive("eps_min", self.eps_min, upper=1e4)
-        _positive("eps_max", self.eps_max, upper=1e4)
+        validate.one_of("model", self.model, MODEL_KINDS)
+        validate.int_in("buffer_len", self.buffer_len, 1, 100000)
+        validate.int_in("n_rbf", self.n_rbf, 1, 100)
+        validate.positive("mu_quad", self.mu_quad, strict=False, upper=1e6)
+        validate.positive("mu_rbf", self.mu_rbf, strict=False, upper=1e6)
+        validate.int_in("max_iter", self.max_iter, 1, 1000)
+        validate.positive("eps_init", self.eps_init, upper=1e4)
+        validate.positive("eps_min", self.eps_min, upper=1e4)
+        validate.positive("eps_max", self.eps_max, upper=1e4)
         if not self.eps_min <= self.eps_init <= self.eps_max:
             raise ValueError(
                 f"eps_init must be in [eps_min, eps_max] = [{self.eps_min}, {self.eps_max}], got {self.eps_init}")
-        _positive("centre_margin", self.centre_margin, strict=False, upper=10.0)
-        _positive("lm_scale_floor", self.lm_scale_floor, upper=1.0)
-        if not isinstance(self.rbfn_restart, bool):
-            raise ValueError(f"rbfn_restart must be a bool, got {self.rbfn_restart!r}")
-        if not isinstance(self.outlier_gate, bool):
-            raise ValueError(f"outlier_gate must be a bool, got {self.outlier_gate!r}")
-        _positive("gate_k", self.gate_k, upper=1e6)
-        _positive("gate_floor", self.gate_floor, strict=False, upper=10.0)
+        validate.positive("centre_margin", self.centre_margin, strict=False, upper=10.0)
+        validate.positive("lm_scale_floor", self.lm_scale_floor, upper=1.0)
+        validate.boolean("rbfn_restart", self.rbfn_restart)
+        validate.boolean("outlier_gate", self.outlier_gate)
+        validate.positive("gate_k", self.gate_k, upper=1e6)
+        validate.positive("gate_floor", self.gate_floor, strict=False, upper=10.0)
 
 
 @dataclass(frozen=True)
@@ -308,13 +262,13 @@ class SimConfig:
     follow_start: float = 2.0
 
     def __post_init__(self):
-        _positive("duration", self.duration, upper=3600.0)
-        _positive("dt", self.dt, upper=10.0)
-        _set(self, "start_xy", _tuple_of("start_xy", self.start_xy, 2))
+        validate.positive("duration", self.duration, upper=3600.0)
+        validate.positive("dt", self.dt, upper=10.0)
+        _set(self, "start_xy", validate.tuple_of("start_xy", self.start_xy, 2))
         n = self.duration / self.dt
         if not math.isfinite(n) or abs(n - round(n)) > 1e-6 or round(n) < 1:
             raise ValueError(f"duration must be a positive multiple of dt={self.dt}, got {self.duration}")
-        _finite("follow_start", self.follow_start)
+        validate.finite("follow_start", self.follow_start)
         if not 0.0 <= self.follow_start < self.duration:
             raise ValueError(f"follow_start must be in [0, duration={self.duration}) s, got {self.follow_start}")
 
@@ -365,25 +319,24 @@ class SweepConfig:
     replicas: int = 0
 
     def __post_init__(self):
-        _int_in("replicas", self.replicas, 0, 1000)
-        seeds = _seq("seeds", self.seeds)
+        validate.int_in("replicas", self.replicas, 0, 1000)
+        seeds = validate.seq("seeds", self.seeds)
         for i, s in enumerate(seeds):
-            _int_in(f"seeds[{i}]", s, 0, 2**63 - 1)
+            validate.int_in(f"seeds[{i}]", s, 0, 2**63 - 1)
         if not seeds:
             raise ValueError("seeds must not be empty")
         _set(self, "seeds", seeds)
-        models = _seq("models", self.models)
+        models = validate.seq("models", self.models)
         if not models:
             raise ValueError("models must not be empty")
         for m in models:
-            if not isinstance(m, str) or m not in MODEL_KINDS:
-                raise ValueError(f"models must be drawn from {MODEL_KINDS}, got {m!r}")
+            validate.one_of("models", m, MODEL_KINDS, phrase="drawn from")
         _set(self, "models", models)
-        horizons = _seq("horizons", self.horizons)
+        horizons = validate.seq("horizons", self.horizons)
         if not horizons:
             raise ValueError("horizons must not be empty")
         for i, n in enumerate(horizons):
-            _int_in(f"horizons[{i}]", n, 1, 10000)
+            validate.int_in(f"horizons[{i}]", n, 1, 10000)
         _set(self, "horizons", horizons)
 
 

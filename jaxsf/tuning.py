@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsf import validate
 from jaxsf.config import ExperimentConfig, MODEL_KINDS, TaskConfig
 from jaxsf.loop import closed_loop as sim
 from jaxsf.mpc import tasks
@@ -232,15 +233,9 @@ def save_weights(path, theta: TuneParams, model: str, horizon: int, base: TaskCo
     return rec
 
 
-def _number(rec: dict, key: str, *, positive: bool, allow_none: bool = False):
-    v = rec.get(key)
-    if v is None and allow_none:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
-            (v <= 0 if positive else v < 0):
-        kind = "a finite number > 0" if positive else "a finite number >= 0"
-        raise ValueError(f"tuned weights: {key!r} must be {kind}, got {v!r}")
-    return float(v)
+def _field(key: str) -> str:
+    """A record key's name in the validation messages."""
+    return f"tuned weights: {key!r}"
 
 
 def parse_weights(rec) -> TunedWeights:
@@ -250,34 +245,24 @@ def parse_weights(rec) -> TunedWeights:
     if rec.get("format") != FORMAT or rec.get("version") != VERSION:
         raise ValueError(f"tuned weights: expected format {FORMAT!r} version {VERSION}, "
                          f"got {rec.get('format')!r} version {rec.get('version')!r}")
-    model = rec.get("model")
-    if model not in MODEL_KINDS:
-        raise ValueError(f"tuned weights: 'model' must be one of {MODEL_KINDS}, got {model!r}")
-    horizon = rec.get("horizon")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"tuned weights: 'horizon' must be an integer >= 1, got {horizon!r}")
+    model = validate.one_of(_field("model"), rec.get("model"), MODEL_KINDS)
+    horizon = validate.int_in(_field("horizon"), rec.get("horizon"), 1)
     w = rec.get("weights")
     if not isinstance(w, list) or len(w) != N_TASKS:
         raise ValueError(f"tuned weights: 'weights' must be a list of {N_TASKS} numbers, got {w!r}")
-    weights = tuple(_number({f"weights[{i}]": x}, f"weights[{i}]", positive=False) for i, x in enumerate(w))
-    lam = _number(rec, "lam", positive=False)
-    mu = _number(rec, "estimator_mu", positive=True, allow_none=True)
+    weights = tuple(validate.finite(_field(f"weights[{i}]"), x, lower=0.0) for i, x in enumerate(w))
+    lam = validate.finite(_field("lam"), rec.get("lam"), lower=0.0)
+    mu = rec.get("estimator_mu")
+    mu = None if mu is None else validate.finite(_field("estimator_mu"), mu, lower=0.0, strict=True)
     base = TaskConfig()
-    x_ref = base.x_ref if rec.get("x_ref") is None else _finite(rec, "x_ref")
-    v_ref = base.v_ref if rec.get("v_ref") is None else _finite(rec, "v_ref")
+    x_ref = base.x_ref if rec.get("x_ref") is None else validate.finite(_field("x_ref"), rec["x_ref"])
+    v_ref = base.v_ref if rec.get("v_ref") is None else validate.finite(_field("v_ref"), rec["v_ref"])
     known = {"format", "version", "model", "horizon", "weights", "lam", "estimator_mu", "x_ref", "v_ref"}
     try:
         task = TaskConfig(weights=weights, lam=lam, x_ref=x_ref, v_ref=v_ref)
     except ValueError as e:
         raise ValueError(f"tuned weights: {e}") from e
     return TunedWeights(task, mu, model, horizon, {k: v for k, v in rec.items() if k not in known})
-
-
-def _finite(rec: dict, key: str) -> float:
-    v = rec[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"tuned weights: {key!r} must be a finite number, got {v!r}")
-    return float(v)
 
 
 def load_weights(path) -> TunedWeights:

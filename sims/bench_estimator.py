@@ -5,7 +5,7 @@ model, the median and 95th percentile of the wall time of one jitted
 ``estimator_step`` (single instance, float64, CPU, ``block_until_ready``),
 warm-started along a real scan sequence (IK along the ideal path of surface
 ``S``, no MPC), after a warm-up pass that also compiles.  The paper's bar is
-5 ms; the issue's goal for the RBFN is 0.5 ms.
+5 ms; the target for the RBFN is 0.5 ms.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import numpy as np
 from jaxsf.config import ExperimentConfig
 from jaxsf.sensing import estimator as E
 from jaxsf.surface import spline as surfaces
+from sims.fig3 import path_scans, run_estimator
 
 
 def time_model(kind: str, scans, ec, repeats: int = 3):
@@ -52,7 +53,7 @@ def main(argv=None):
     cfg = ExperimentConfig()
     frame = surfaces.surface_frame(cfg.surface)
     ys = cfg.sim.start_xy[1] + cfg.task.v_ref * cfg.sim.dt * jnp.arange(args.steps)
-    scans = E.path_scans(surfaces.make_bspline(args.seed), frame, ys, cfg).scans
+    scans = path_scans(surfaces.make_bspline(args.seed), frame, ys, cfg).scans
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"{platform.platform()}, jax {jax.__version__} on {jax.devices()[0].platform}")
     print(f"surface {args.seed}, {args.steps - 1} steps along the path, L = {cfg.estimator.buffer_len}, "
@@ -63,7 +64,7 @@ def main(argv=None):
                 ("rbfn (no cold restart)", "rbfn", dataclasses.replace(cfg.estimator, rbfn_restart=False))]
     for label, kind, ec in variants:
         t, _ = time_model(kind, scans, ec)
-        _, hist = E.run_estimator(kind, scans, ec)
+        _, hist = run_estimator(kind, scans, ec)
         it = float(np.mean(np.asarray(hist.iterations)[1:]))
         print(f"{label:<24}{1e3 * np.median(t):>12.3f}{1e3 * np.percentile(t, 95):>10.3f}"
               f"{1e3 * np.max(t):>10.3f}{it:>11.1f}")

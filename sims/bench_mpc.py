@@ -74,7 +74,8 @@ def sample_steps(n_loop: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(1, n_loop - 1, min(k, n_loop - 1)).round().astype(int))
 
 
-def _pct(t):
+def percentiles(t):
+    """(median, 95th percentile) [ms] of the times ``t`` [s]."""
     t = 1e3 * np.asarray(t)
     return float(np.median(t)), float(np.percentile(t, 95))
 
@@ -124,7 +125,7 @@ def latency_row(model, N, cfg, spline, frame, args):
     t_loop = time.perf_counter() - t0
     idx = sample_steps(args.loop_steps, args.steps)
     ref = _ref()
-    shape = ref._shape_of(model, recs[0].data.surf)
+    shape = ref.shape_of(model, recs[0].data.surf)
     t0 = time.perf_counter()
     ocp = ref.get_solver(model, N, shape, "fatrop", tol=cfg.mpc.tol, obj_scale=cfg.mpc.obj_scale,
                          jit=args.fatrop_jit)
@@ -141,8 +142,8 @@ def latency_row(model, N, cfg, spline, frame, args):
         cf.append(bool(r["success"]))
         oj = float(rec.stats.objective)
         dobj.append((oj - r["obj"]) / abs(r["obj"]))
-    jm, jp = _pct(tj)
-    fm, fp = _pct(tf)
+    jm, jp = percentiles(tj)
+    fm, fp = percentiles(tf)
     return dict(model=model, N=N, n_samples=len(idx), jax_median_ms=jm, jax_p95_ms=jp,
                 jax_iters=float(np.mean(ij)), jax_converged=int(np.sum(cj)),
                 fatrop_median_ms=fm, fatrop_p95_ms=fp, fatrop_iters=float(np.mean(itf)),
@@ -150,7 +151,7 @@ def latency_row(model, N, cfg, spline, frame, args):
                 obj_rel_diff_jax_minus_fatrop_max=float(np.max(dobj)),
                 obj_rel_diff_jax_minus_fatrop_min=float(np.min(dobj)),
                 J=closed_loop_cost(recs), loop_steps=args.loop_steps,
-                jax_all_steps_median_ms=_pct([r.solve_s for r in recs])[0],
+                jax_all_steps_median_ms=percentiles([r.solve_s for r in recs])[0],
                 loop_wall_s=t_loop, fatrop_build_s=t_build), recs
 
 
@@ -163,7 +164,7 @@ def realtime_rows(model, N, cfg, spline, frame, args, J_conv):
         status = np.array([r.status for r in recs])
         u = np.array([np.asarray(r.log.u) for r in recs])
         x = np.array([np.asarray(r.log.x) for r in recs])
-        m, p = _pct([r.solve_s for r in recs])
+        m, p = percentiles([r.solve_s for r in recs])
         J = closed_loop_cost(recs)
         rows.append(dict(model=model, N=N, max_iter=k, J=J, J_converged=J_conv, J_ratio=J / J_conv,
                          median_ms=m, p95_ms=p, steps_at_budget=int(np.sum(status == solver.MAX_ITER)),

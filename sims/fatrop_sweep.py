@@ -100,7 +100,7 @@ def fatrop_solver(static: sim.LoopStatic, surf):
     of the surface model ``surf``."""
     ref = _ref()
     cfg = static.cfg
-    return ref.get_solver(static.kind, static.horizon, ref._shape_of(static.kind, surf), "fatrop",
+    return ref.get_solver(static.kind, static.horizon, ref.shape_of(static.kind, surf), "fatrop",
                           tol=cfg.mpc.tol, max_iter=FATROP_MAX_ITER, obj_scale=cfg.mpc.obj_scale,
                           dt=cfg.mpc.dt, robot=cfg.robot, tool=cfg.tool)
 
@@ -229,8 +229,8 @@ def run_one(key: RunKey, cfg: ExperimentConfig, n_steps: int, fp: str, on_step=N
     run = sim.make_run(make_bspline(key.seed, cfg.surface), surface_frame(cfg.surface), cfg, key.horizon,
                        seed=key.seed)
     res = fatrop_closed_loop(static, run, n_steps, on_step)
-    fm, fp95 = bench_mpc._pct(res.fatrop_s)
-    jm, jp95 = bench_mpc._pct(res.jax_s)
+    fm, fp95 = bench_mpc.percentiles(res.fatrop_s)
+    jm, jp95 = bench_mpc.percentiles(res.jax_s)
     extra = dict(solver="fatrop", n_steps=n_steps, fatrop_failures=len(res.failures), failures=res.failures,
                  fallback_input=FALLBACK, fatrop_ms_median=fm, fatrop_ms_p95=fp95,
                  fatrop_ms_max=float(1e3 * np.max(res.fatrop_s)), fatrop_total_s=float(np.sum(res.fatrop_s)),

@@ -100,7 +100,7 @@ def table_rows(label, logs, cases, seeds, steps, cfg):
             "margin_qd": float(cfg.robot.qd_max - np.max(np.abs(qd))),
             "not_converged": int(np.sum(logs.mpc_status[sl] != solver.CONVERGED)),
             "fallbacks": int(np.sum(logs.fallback[sl])),
-            "empty_scans": int(np.sum(logs.est_status[sl] == estimation.STATUS_EMPTY_SCAN)),
+            "empty_scans": int(np.sum(logs.est_status[sl] == estimation.EstimatorStatus.EMPTY_SCAN)),
             "gated": int(np.sum(logs.n_gated[sl])),
             "fault_steps": int(np.sum(logs.fault[sl] != 0)),
         })

@@ -8,11 +8,17 @@ buffer points and the region ahead the MPC extrapolates into (up to
 0.5 s x 0.25 m/s = 12.5 cm past the task frame); (b) the cross-section along
 x through the task frame; (c, d) maps of each fit's error against the truth
 around the task frame, with the buffer points.
+
+:func:`path_scans` and :func:`run_estimator` (the scan sequence and the
+estimator run over it) also serve the estimator's tests and
+``sims.bench_estimator``.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import os
+from typing import NamedTuple
 
 import matplotlib
 
@@ -22,12 +28,65 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxsf.sensing import estimator as E  # noqa: E402
+from jaxsf.config import EstimatorConfig, ExperimentConfig  # noqa: E402
+from jaxsf.mpc import tasks  # noqa: E402
+from jaxsf.robot import kinematics  # noqa: E402
+from jaxsf.sensing import estimator as E, laser as sensor  # noqa: E402
+from jaxsf.sensing.laser import Scan  # noqa: E402
 from jaxsf.surface import models  # noqa: E402
-from jaxsf.surface import spline as surfaces
-from jaxsf.config import ExperimentConfig  # noqa: E402
+from jaxsf.surface import spline as surfaces  # noqa: E402
 
 AHEAD = 0.125  # m, longest MPC horizon 0.5 s x 0.25 m/s
+
+
+# ---------------------------------------------------------------- scan sequences (this figure, tests, benchmarks)
+
+class PathScans(NamedTuple):
+    """A kinematic scan sequence of K steps (:func:`path_scans`)."""
+
+    q: jnp.ndarray  # (K, 6) joint angles [rad]
+    scans: Scan  # leading axis K
+    ik_residual: jnp.ndarray  # (K,) max-norm pose error of the IK
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def path_scans(spline, frame, ys, cfg: ExperimentConfig = ExperimentConfig()) -> PathScans:
+    """Kinematic (no MPC) scan sequence along the ideal path: for each ys[k]
+    [m] the task frame is put on the target pose at (cfg.task.x_ref, ys[k])
+    by IK (from the scenario's seed configuration for the first, warm-started from the previous
+    solution afterwards, so it stays on the seed's branch) and scanned."""
+    xr = cfg.task.x_ref
+
+    def ik(q_prev, y, iters):
+        T = tasks.target_pose(spline, frame, jnp.stack([jnp.asarray(xr, ys.dtype), y]))
+        return kinematics.inverse_kinematics(T, q_prev, cfg.robot, cfg.tool, iters=iters)
+
+    first = ik(jnp.asarray(cfg.robot.q_seed), ys[0], 60)
+
+    def body(q_prev, y):
+        res = ik(q_prev, y, 8)
+        return res.q, (res.q, res.residual)
+
+    _, (qs, resid) = jax.lax.scan(body, first.q, ys)
+    scans = jax.vmap(lambda q: sensor.scan(q, "ground_truth", spline, frame, cfg.robot, cfg.tool))(qs)
+    return PathScans(qs, scans, resid)
+
+
+def run_estimator(kind: str, scans: Scan, cfg: EstimatorConfig = EstimatorConfig(), params=None):
+    """Run the estimator over a scan sequence (leading axis K): init on the
+    first, step on the rest.  Returns the final state and the stacked states
+    after every step (K, ...)."""
+    first = jax.tree.map(lambda v: v[0], scans)
+    rest = jax.tree.map(lambda v: v[1:], scans)
+    s0 = E.estimator_init(kind, first, cfg, params)
+
+    def body(s, sc):
+        s2 = E.estimator_step(kind, s, sc, cfg)
+        return s2, s2
+
+    sK, hist = jax.lax.scan(body, s0, rest)
+    hist = jax.tree.map(lambda h, v: jnp.concatenate([v[None], h]), hist, s0)
+    return sK, hist
 
 
 def heights(kind, params, X, Y):
@@ -49,8 +108,8 @@ def main(argv=None):
     spline = surfaces.make_bspline(args.seed)
     dy = cfg.task.v_ref * cfg.sim.dt
     ys = cfg.sim.start_xy[1] + dy * jnp.arange(args.steps)
-    scans = E.path_scans(spline, frame, ys, cfg).scans
-    fits = {k: E.run_estimator(k, scans, cfg.estimator)[0] for k in ("quadratic", "rbfn")}
+    scans = path_scans(spline, frame, ys, cfg).scans
+    fits = {k: run_estimator(k, scans, cfg.estimator)[0] for k in ("quadratic", "rbfn")}
     xt, yt = cfg.task.x_ref, float(ys[-1])
     buf = fits["rbfn"].buffer
     P = np.asarray(buf.points)[np.asarray(buf.valid)]

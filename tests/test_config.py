@@ -233,7 +233,8 @@ def test_a_computation_without_float64_is_refused():
     import subprocess
     import sys
 
-    code = ("import jaxsf; from jaxsf import simulation as sim, surfaces; cfg = jaxsf.default_config(); "
+    code = ("import jaxsf; from jaxsf.loop import closed_loop as sim; from jaxsf.surface import spline as surfaces; "
+            "cfg = jaxsf.default_config(); "
             "r = sim.make_run(surfaces.make_bspline(0), surfaces.surface_frame(cfg.surface), cfg, 2); "
             "sim.loop_init(sim.LoopStatic('quadratic', 2, cfg), r)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

@@ -1,5 +1,6 @@
 """Estimator (eq. 6, docs/scenario.md, "Estimator"): buffer, quadratic and RBFN fits."""
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -10,10 +11,12 @@ from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
 from jaxsf.config import ExperimentConfig
-from jaxsf.sensing import estimator as E
+from jaxsf.sensing import estimator as E, fit as Fit
+from jaxsf.sensing.fit import EstimatorStatus
 from jaxsf.sensing.laser import Scan
 from jaxsf.surface import models, spline as surfaces
 from jaxsf.surface.models import RBFNParams
+from sims.fig3 import path_scans, run_estimator
 
 CFG = ExperimentConfig()
 EC = CFG.estimator
@@ -29,10 +32,10 @@ def path():
     frame = surfaces.surface_frame(CFG.surface)
     ys = -0.75 + 0.0025 * jnp.arange(K)
     splines = surfaces.stack_bsplines([surfaces.make_bspline(s) for s in SEEDS])
-    ps = jax.jit(jax.vmap(lambda sp: E.path_scans(sp, frame, ys, CFG)))(splines)
+    ps = jax.jit(jax.vmap(lambda sp: path_scans(sp, frame, ys, CFG)))(splines)
     assert float(jnp.max(ps.ik_residual)) < 1e-10
     assert bool(jnp.all(ps.scans.valid))
-    hist = jax.jit(jax.vmap(lambda sc: E.run_estimator("rbfn", sc, EC)[1]))(ps.scans)
+    hist = jax.jit(jax.vmap(lambda sc: run_estimator("rbfn", sc, EC)[1]))(ps.scans)
     return ps, hist
 
 
@@ -47,7 +50,7 @@ def samples(path):
     prev = jax.tree.map(lambda v: v[si, kk - 1], hist.params)
     bufs = jax.tree.map(lambda v: v[si, kk], hist.buffer)
     scans = jax.tree.map(lambda v: v[si, kk], ps.scans)
-    prev = jax.vmap(lambda p, b, sc: E.rbfn_reseed(p, b, sc, EC))(prev, bufs, scans)
+    prev = jax.vmap(lambda p, b, sc: Fit.rbfn_reseed(p, b, sc, EC))(prev, bufs, scans)
     return prev, bufs
 
 
@@ -64,6 +67,15 @@ def _scan(points, valid=None):
 def _first_scan(path, i=0):
     ps, _ = path
     return jax.tree.map(lambda v: v[i, 0], ps.scans)
+
+
+def test_status_labels_and_dtype(path):
+    """The labels are the strings records carry; under jit a status is int32."""
+    assert {int(s): s.label for s in EstimatorStatus} == {
+        0: "ok", 1: "max_iter", 2: "empty_scan", 3: "nonfinite", 4: "ground_truth"}
+    assert all(s.message for s in EstimatorStatus)
+    state = E.estimator_init("quadratic", _first_scan(path), EC)
+    assert state.status.dtype == jnp.int32 and EstimatorStatus(int(state.status)) is EstimatorStatus.OK
 
 
 # ---------------------------------------------------------------- buffer
@@ -98,12 +110,12 @@ def _numpy_quadratic(buffer, mu):
 
 def test_quadratic_equals_numpy_lstsq(samples):
     _, bufs = samples
-    fit = jax.jit(jax.vmap(lambda b: E.quadratic_fit(b, EC.mu_quad)))(bufs)
+    fit = jax.jit(jax.vmap(lambda b: Fit.quadratic_fit(b, EC.mu_quad)))(bufs)
     for i in range(bufs.points.shape[0]):
         b = _take(bufs, i)
         if i % 3 == 0:  # also with some invalid points
             b = b._replace(valid=b.valid.at[::7].set(False))
-            f = E.quadratic_fit(b, EC.mu_quad)
+            f = Fit.quadratic_fit(b, EC.mu_quad)
             theta, cost = f.params.theta, f.cost
         else:
             theta, cost = fit.params.theta[i], fit.cost[i]
@@ -117,12 +129,12 @@ def test_quadratic_equals_numpy_lstsq(samples):
 def test_rbfn_jacobian_matches_autodiff(samples):
     prev, bufs = samples
     for i in (0, 17, 33):
-        th = E.rbfn_pack(_take(prev, i))
+        th = Fit.rbfn_pack(_take(prev, i))
         b = _take(bufs, i)
-        r, J = E.rbfn_residual_jacobian(th, b, EC.mu_rbf, N)
-        Jad = jax.jacfwd(lambda t: E.rbfn_residual_jacobian(t, b, EC.mu_rbf, N)[0])(th)
+        r, J = Fit.rbfn_residual_jacobian(th, b, EC.mu_rbf, N)
+        Jad = jax.jacfwd(lambda t: Fit.rbfn_residual_jacobian(t, b, EC.mu_rbf, N)[0])(th)
         assert np.max(np.abs(np.asarray(J - Jad))) <= 1e-10 * np.max(np.abs(np.asarray(Jad)))
-        assert abs(float(r @ r) - float(E.rbfn_cost(_take(prev, i), b, EC.mu_rbf))) <= 1e-12 * float(r @ r)
+        assert abs(float(r @ r) - float(Fit.rbfn_cost(_take(prev, i), b, EC.mu_rbf))) <= 1e-12 * float(r @ r)
 
 
 def _scipy_fit(x0, buffer, lo, hi):
@@ -149,48 +161,63 @@ def test_rbfn_converged_cost_matches_scipy(samples):
     in); and on all 50 JAX's point is stationary: scipy restarted there gains
     less than 1e-6 relative."""
     prev, bufs = samples
-    fits = jax.jit(jax.vmap(lambda p, b: E.rbfn_fit(p, b, EC, 5000)))(prev, bufs)
+    fits = jax.jit(jax.vmap(lambda p, b: Fit.rbfn_fit(p, b, EC, 5000)))(prev, bufs)
     rel, lower, agree = [], 0, 0
     for i in range(bufs.points.shape[0]):
         b = _take(bufs, i)
-        lo, hi = map(np.asarray, E.rbfn_bounds(b, EC))
+        lo, hi = map(np.asarray, Fit.rbfn_bounds(b, EC))
         c_jax = float(fits.cost[i])
-        c_ref = _scipy_fit(np.clip(np.asarray(E.rbfn_pack(_take(prev, i))), lo, hi), b, lo, hi)
+        c_ref = _scipy_fit(np.clip(np.asarray(Fit.rbfn_pack(_take(prev, i))), lo, hi), b, lo, hi)
         r = (c_jax - c_ref) / c_ref
         rel.append(r)
         agree += abs(r) <= 1e-6
         lower += r < -1e-6
-        c_restart = _scipy_fit(np.asarray(E.rbfn_pack(_take(fits.params, i))), b, lo, hi)
+        c_restart = _scipy_fit(np.asarray(Fit.rbfn_pack(_take(fits.params, i))), b, lo, hi)
         assert c_restart >= c_jax * (1.0 - 1e-6), (i, c_jax, c_restart)
-        assert np.isfinite(c_jax) and int(fits.status[i]) in (E.STATUS_OK, E.STATUS_MAX_ITER)
+        assert np.isfinite(c_jax) and int(fits.status[i]) in (EstimatorStatus.OK, EstimatorStatus.MAX_ITER)
     print(f"\nRBFN vs scipy: {agree} agree to 1e-6, {lower} lower, worst rel {max(rel):.2e}")
     assert agree + lower >= 45, sorted(rel)[-8:]
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "n_iter"))
+def rbfn_cost_history(params, buffer, cfg, n_iter: int):
+    """Costs (n_iter + 1,) after 0..n_iter LM trials of :func:`jaxsf.sensing.fit.rbfn_fit`
+    (trials after convergence repeat the last cost) and the final RBFNParams:
+    drives the fit's own LM trial, so its monotonicity can be checked."""
+    st, evaluate, lo, hi = Fit._lm_setup(params, buffer, cfg)
+
+    def body(s, _):
+        s2 = Fit._lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor)
+        return s2, s2.cost
+
+    st2, costs = jax.lax.scan(body, st, None, length=n_iter)
+    return jnp.concatenate([st.cost[None], costs]), Fit.rbfn_unpack(st2.theta, cfg.n_rbf)
+
+
 def test_rbfn_cost_never_increases(samples):
     prev, bufs = samples
-    costs, final = jax.jit(jax.vmap(lambda p, b: E.rbfn_cost_history(p, b, EC, 40)))(prev, bufs)
+    costs, final = jax.jit(jax.vmap(lambda p, b: rbfn_cost_history(p, b, EC, 40)))(prev, bufs)
     c = np.asarray(costs)
     assert np.all(np.isfinite(c))
     assert np.all(np.diff(c, axis=1) <= 0.0)
     # ... and the reported cost is the cost of the reported parameters.
-    direct = jax.vmap(lambda p, b: E.rbfn_cost(p, b, EC.mu_rbf))(final, bufs)
+    direct = jax.vmap(lambda p, b: Fit.rbfn_cost(p, b, EC.mu_rbf))(final, bufs)
     np.testing.assert_allclose(np.asarray(direct), c[:, -1], rtol=1e-12)
 
 
 def test_rbfn_initial_estimate_is_spec(path):
     scan = _first_scan(path)
     st0 = E.estimator_init("rbfn", scan, EC)
-    p0 = E.rbfn_initial(scan, EC)
+    p0 = Fit.rbfn_initial(scan, EC)
     np.testing.assert_array_equal(np.asarray(p0.a), 0.0)
     np.testing.assert_array_equal(np.asarray(p0.eps), EC.eps_init)
     np.testing.assert_array_equal(np.asarray(p0.c), np.asarray(scan.points[:, :2]))
     assert int(st0.iterations) <= EC.max_iter
-    assert float(st0.cost) < float(E.rbfn_cost(p0, st0.buffer, EC.mu_rbf))
+    assert float(st0.cost) < float(Fit.rbfn_cost(p0, st0.buffer, EC.mu_rbf))
 
 
 def _bounds_hold(params, buffer, cfg):
-    lo, hi = E.centre_box(buffer, cfg.centre_margin)
+    lo, hi = Fit.centre_box(buffer, cfg.centre_margin)
     return (bool(jnp.all((params.eps >= cfg.eps_min) & (params.eps <= cfg.eps_max)))
             and bool(jnp.all((params.c >= lo) & (params.c <= hi))))
 
@@ -212,7 +239,7 @@ def test_bounds_always_hold_and_estimates_finite(seed, eps, a, shift, n_invalid,
     valid = np.ones(L, bool)
     valid[rng.choice(L, size=n_invalid, replace=False)] = False
     pts[rng.choice(L, size=nan_rows, replace=False), rng.integers(0, 3)] = np.nan
-    buf = E.Buffer(jnp.asarray(pts), jnp.asarray(valid))
+    buf = Fit.Buffer(jnp.asarray(pts), jnp.asarray(valid))
     # A warm start anywhere, in or out of the bounds.
     params = RBFNParams(jnp.asarray(a), jnp.asarray(eps), jnp.asarray(pts[:N, :2] + np.asarray(shift)))
     params = params._replace(c=jnp.nan_to_num(params.c, nan=0.7))
@@ -221,7 +248,7 @@ def test_bounds_always_hold_and_estimates_finite(seed, eps, a, shift, n_invalid,
     out = _step_rbfn(state, scan)
     assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(out.params))
     assert np.isfinite(float(out.cost))
-    if int(out.status) in (E.STATUS_OK, E.STATUS_MAX_ITER):
+    if int(out.status) in (EstimatorStatus.OK, EstimatorStatus.MAX_ITER):
         assert _bounds_hold(out.params, out.buffer, EC)
         assert int(out.iterations) <= EC.max_iter
 
@@ -246,7 +273,7 @@ def test_degenerate_buffers_give_finite_estimates(kind, case):
         state = E.estimator_step(kind, state, _scan(moved, valid), EC)
         leaves = jax.tree.leaves(state.params) + [state.cost]
         assert all(bool(jnp.all(jnp.isfinite(v))) for v in leaves), (kind, case, k)
-        assert int(state.status) in (E.STATUS_OK, E.STATUS_MAX_ITER)
+        assert int(state.status) in (EstimatorStatus.OK, EstimatorStatus.MAX_ITER)
         val = models.height(kind, state.params, 0.7, -0.7)
         assert np.isfinite(float(val))
     if case == "flat":
@@ -271,7 +298,7 @@ def test_empty_scan_keeps_estimate_and_buffer(path, kind):
     state = E.estimator_init(kind, _first_scan(path), EC)
     empty = Scan(jnp.full((5, 3), jnp.nan), jnp.zeros(5, bool), jnp.full(5, 0.4))
     out = E.estimator_step(kind, state, empty, EC)
-    assert int(out.status) == E.STATUS_EMPTY_SCAN and int(out.iterations) == 0
+    assert int(out.status) == EstimatorStatus.EMPTY_SCAN and int(out.iterations) == 0
     for u, v in zip(jax.tree.leaves(state.params) + jax.tree.leaves(state.buffer),
                     jax.tree.leaves(out.params) + jax.tree.leaves(out.buffer)):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
@@ -282,7 +309,7 @@ def test_ground_truth_passes_params_through(path):
     scan = _first_scan(path)
     state = E.estimator_init("ground_truth", scan, EC, spline)
     out = E.estimator_step("ground_truth", state, scan, EC)
-    assert int(out.status) == E.STATUS_GROUND_TRUTH
+    assert int(out.status) == EstimatorStatus.GROUND_TRUTH
     for u, v in zip(jax.tree.leaves(spline), jax.tree.leaves(out.params)):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     with pytest.raises(ValueError):
@@ -295,7 +322,7 @@ def test_estimator_tracks_the_surface(path):
     ps, hist = path
     spline = surfaces.make_bspline(0)
     ys = -0.75 + 0.0025 * np.arange(K)
-    _, qh = E.run_estimator("quadratic", jax.tree.map(lambda v: v[0], ps.scans), EC)
+    _, qh = run_estimator("quadratic", jax.tree.map(lambda v: v[0], ps.scans), EC)
     for kind, h in (("quadratic", qh), ("rbfn", _take(hist, 0))):
         est = jax.vmap(lambda p, y: models.height(kind, p, 0.7, y))(h.params, jnp.asarray(ys))
         true = jax.vmap(lambda y: models.height("ground_truth", spline, 0.7, y))(jnp.asarray(ys))
@@ -306,7 +333,7 @@ def test_no_restart_config_also_bounded(samples):
     cfg = dataclasses.replace(EC, rbfn_restart=False)
     prev, bufs = samples
     b = _take(bufs, 5)
-    fit = E.rbfn_fit(E.rbfn_reseed(_take(prev, 5), b, Scan(b.points[-5:], b.valid[-5:], None), cfg), b, cfg)
+    fit = Fit.rbfn_fit(Fit.rbfn_reseed(_take(prev, 5), b, Scan(b.points[-5:], b.valid[-5:], None), cfg), b, cfg)
     assert _bounds_hold(fit.params, b, cfg) and int(fit.iterations) <= cfg.max_iter
 
 
@@ -373,7 +400,7 @@ def _perturbed_fits(cfg, prev, bufs, scale=1e-12):
     """10-trial fits (the estimator's) on each buffer and on it plus N(0,
     scale) m noise on every coordinate; returns the two theta (b, 4n)."""
     noise = np.random.default_rng(1).normal(0.0, scale, bufs.points.shape)
-    fit = jax.jit(jax.vmap(lambda p, b: E.rbfn_pack(E.rbfn_fit(p, b, cfg).params)))
+    fit = jax.jit(jax.vmap(lambda p, b: Fit.rbfn_pack(Fit.rbfn_fit(p, b, cfg).params)))
     return np.asarray(fit(prev, bufs)), np.asarray(fit(prev, bufs._replace(points=bufs.points + noise)))
 
 
@@ -392,7 +419,7 @@ def test_lm_scale_floor_keeps_a_weak_unit_insensitive_to_round_off(samples):
     eps_rel = np.abs(t1[:, N:2 * N] - t0[:, N:2 * N]) / t0[:, N:2 * N]
     dc = np.abs(t1[:, 2 * N:] - t0[:, 2 * N:])
     assert eps_rel.max() < 1e-9 and dc.max() < 1e-9, (eps_rel.max(), dc.max())
-    assert _bounds_hold(E.rbfn_unpack(jnp.asarray(t0[0]), N), _take(bufs, 0), cfg)
+    assert _bounds_hold(Fit.rbfn_unpack(jnp.asarray(t0[0]), N), _take(bufs, 0), cfg)
 
 
 def test_lm_scale_floor_validated():

@@ -18,6 +18,7 @@ from jaxsf.loop import closed_loop as sim, faults as F
 from jaxsf.mpc import solver, tasks
 from jaxsf.sensing import estimator as E, laser as sensor
 from jaxsf.surface.spline import bspline_height, make_bspline, surface_frame
+from sims.fig3 import path_scans, run_estimator
 
 CFG = jaxsf.default_config()
 FRAME = surface_frame(CFG.surface)
@@ -198,7 +199,7 @@ def test_outlier_gate_rejects_outliers_and_follows_a_step():
     K = 80
     spline = make_bspline(0, CFG.surface)
     ys = -0.75 + 0.0025 * jnp.arange(K)
-    ps = E.path_scans(spline, FRAME, ys, CFG)
+    ps = path_scans(spline, FRAME, ys, CFG)
     keys = jax.random.split(jax.random.PRNGKey(3), K)
     out = F.FaultConfig(outlier_frac=0.1, outlier_mag=0.05).params()
     bad = jax.vmap(lambda q, sc, key: F.corrupt(out, sensor.Scan(*sc), q, FRAME, CFG, key, 1)[0])(
@@ -215,16 +216,16 @@ def test_outlier_gate_rejects_outliers_and_follows_a_step():
                                                                              + (yy - pp.c[:, 1]) ** 2))))(p, y)
         return float(jnp.max(jnp.abs(ze - zt)))
 
-    ref = task_err(E.run_estimator("rbfn", ps.scans, CFG.estimator)[1])
-    plain = task_err(E.run_estimator("rbfn", bad, CFG.estimator)[1])
-    _, hist = E.run_estimator("rbfn", bad, on)
+    ref = task_err(run_estimator("rbfn", ps.scans, CFG.estimator)[1])
+    plain = task_err(run_estimator("rbfn", bad, CFG.estimator)[1])
+    _, hist = run_estimator("rbfn", bad, on)
     gated = task_err(hist)
     assert abs(int(jnp.sum(hist.n_gated)) - n_out) <= 1  # the outliers, and (almost) nothing else
     # Measured: ref 2.9 mm, gated 3.0 mm, plain 10.7 mm.
     assert gated < ref + 5e-4 and plain > ref + 5e-3, (ref, gated, plain)
     # Clean data: the gate rejects nothing, so the estimate is bit-identical.
-    _, h_clean = E.run_estimator("rbfn", ps.scans, on)
-    _, h_ref = E.run_estimator("rbfn", ps.scans, CFG.estimator)
+    _, h_clean = run_estimator("rbfn", ps.scans, on)
+    _, h_ref = run_estimator("rbfn", ps.scans, CFG.estimator)
     assert int(jnp.sum(h_clean.n_gated)) == 0
     for a, b in zip(jax.tree.leaves(h_clean.params), jax.tree.leaves(h_ref.params)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
@@ -233,8 +234,8 @@ def test_outlier_gate_rejects_outliers_and_follows_a_step():
     # (measured: 4 of the 200 raised points), and 20 scans later, with the
     # buffer on the raised side, the estimate has followed the step.
     stepped = ps.scans._replace(points=ps.scans.points.at[40:, :, 2].add(0.02))
-    _, h_step = E.run_estimator("rbfn", stepped, on)
-    _, h_step0 = E.run_estimator("rbfn", stepped, CFG.estimator)
+    _, h_step = run_estimator("rbfn", stepped, on)
+    _, h_step0 = run_estimator("rbfn", stepped, CFG.estimator)
     n_g = np.asarray(h_step.n_gated)
     assert n_g[40] == 0 and 0 <= int(n_g.sum()) <= 10, n_g
     from jaxsf.surface import models
@@ -270,11 +271,11 @@ def test_statuses_record_each_fault(faulty):
     inside = (k >= 10) & (k < 25)
     assert np.all((d.fault == F.FAULT_DROPOUT) == inside)
     assert np.all(d.n_valid[inside] == 0) and np.all(d.n_valid[~inside] == 5)
-    assert np.all(d.est_status[inside] == E.STATUS_EMPTY_SCAN)
-    assert not np.any(d.est_status[~inside] == E.STATUS_EMPTY_SCAN)
+    assert np.all(d.est_status[inside] == E.EstimatorStatus.EMPTY_SCAN)
+    assert not np.any(d.est_status[~inside] == E.EstimatorStatus.EMPTY_SCAN)
     # All readings NaN (flagged valid by the "driver"): every scan is empty for the estimator.
     an = get("all_nan")
-    assert np.all(an.fault == F.FAULT_NONFINITE) and np.all(an.est_status[1:] == E.STATUS_EMPTY_SCAN)
+    assert np.all(an.fault == F.FAULT_NONFINITE) and np.all(an.est_status[1:] == E.EstimatorStatus.EMPTY_SCAN)
     # The step enters the laser's view within the run.
     s = get("step")
     assert not s.fault[0] & F.FAULT_STEP and s.fault[-1] & F.FAULT_STEP
@@ -304,7 +305,7 @@ def test_poisoned_runs_are_safe_and_flagged(faulty, name):
     elif name == "impossible_start":  # IK fails (finite), the laser sees nothing; still within limits
         _assert_safe(lg)
         assert res > 1e-3, res
-        assert np.all(lg.n_valid == 0) and np.all(lg.est_status[1:] == E.STATUS_EMPTY_SCAN)
+        assert np.all(lg.n_valid == 0) and np.all(lg.est_status[1:] == E.EstimatorStatus.EMPTY_SCAN)
     else:  # NaN surface: no start pose (NaN IK, q NaN), no solve starts, the input held at 0, at rest
         assert np.isnan(res), res
         assert np.all(np.isin(lg.mpc_status, [solver.NONFINITE, solver.INFEASIBLE_START])) and np.all(lg.fallback)

@@ -20,7 +20,7 @@ from jaxsf.surface import spline as surfaces  # noqa: E402
 from jaxsf.mpc import tasks
 from jaxsf.config import ExperimentConfig, SurfaceConfig  # noqa: E402
 from jaxsf.surface.models import QuadraticParams, RBFNParams  # noqa: E402
-from jaxsf.reference import casadi_ocp as ref  # noqa: E402
+from jaxsf.reference import casadi_model, casadi_ocp as ref  # noqa: E402
 
 
 def _rot(ax, ang):
@@ -82,7 +82,7 @@ def test_task_errors_match_jax(setup, kind):
     X = np.concatenate([x0[:6] + 0.05 * rng.standard_normal((50, 6)), 0.5 * rng.uniform(-1, 1, (50, 6))], axis=1)
     tp = tasks.task_params()
     e_jax = np.asarray(jax.vmap(lambda x: tasks.task_errors(x, kind, params, frame, tp))(jnp.asarray(X)))
-    e_ref = ref.task_errors_ref(X, kind, params, frame, tp)
+    e_ref = casadi_model.task_errors_ref(X, kind, params, frame, tp)
     assert e_ref.shape == (50, 5)
     assert np.max(np.abs(e_jax - e_ref)) < 1e-12
     # the errors are not trivially zero (the check is meaningful)
@@ -94,7 +94,7 @@ def _check_solution(r, x0, N):
     x, u = r["x"], r["u"]
     assert x.shape == (N + 1, 12) and u.shape == (N, 6)
     assert np.array_equal(x[0], x0)
-    A, B = ref.dynamics_matrices(0.01)
+    A, B = casadi_model.dynamics_matrices(0.01)
     assert np.max(np.abs(x[1:] - (x[:-1] @ A.T + u @ B.T))) < 1e-9
     tol = 1e-9
     assert np.all(np.abs(u) <= 1.0 + tol)
@@ -114,7 +114,7 @@ def test_fatrop_ipopt_agree(setup, kind, N, frame_name):
         _check_solution(r, x0, N)
     assert abs(rf["obj"] - ri["obj"]) <= 1e-8 * abs(ri["obj"])
     # the objective the solver reports is the scenario's cost of its trajectory
-    ocp = ref.get_solver(kind, N, ref._shape_of(kind, params), "ipopt")
+    ocp = ref.get_solver(kind, N, casadi_model.shape_of(kind, params), "ipopt")
     assert abs(ocp.objective(ri["x"], ri["u"], ri["P"]) - ri["obj"]) < 1e-15
     # start at rest: the acceleration limits are active on the first stages
     assert np.max(np.abs(ri["u"][0])) > 1.0 - 1e-6

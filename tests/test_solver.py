@@ -40,7 +40,6 @@ import jax.numpy as jnp  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as hst  # noqa: E402
 
-from jaxsf.sensing import estimator as estimation  # noqa: E402
 from jaxsf.mpc import ocp, solver, tasks
 from jaxsf.sensing import laser as sensor
 from jaxsf.surface import spline as surfaces
@@ -48,6 +47,7 @@ from jaxsf.config import ExperimentConfig  # noqa: E402
 from jaxsf.reference import casadi_ocp as ref  # noqa: E402
 from jaxsf.loop.closed_loop import LoopStatic, make_run  # noqa: E402
 from sims.closed_loop_states import SteppedLoop  # noqa: E402
+from sims.fig3 import path_scans, run_estimator  # noqa: E402
 from tests import kkt_oracles  # noqa: E402
 
 N = 20
@@ -141,13 +141,13 @@ def _build(loop, name):
     # Estimates of the closed loop's own scans (RBFN warm-started step to step).
     scans = jax.vmap(lambda q: sensor.scan(q, "ground_truth", recs[0].data.surf, FRAME, CFG.robot, CFG.tool))(
         jnp.asarray(xs[:, :6]))
-    fits = {k: estimation.run_estimator(k, scans, CFG.estimator)[1].params for k in ("quadratic", "rbfn")}
+    fits = {k: run_estimator(k, scans, CFG.estimator)[1].params for k in ("quadratic", "rbfn")}
     # Estimates on other surfaces, along the ideal path near the start.
     ys = CFG.sim.start_xy[1] + 0.0025 * jnp.arange(40)
     other = {}
     for seed in range(1, 1 + min(4, n_random)):
-        ps = estimation.path_scans(surfaces.make_bspline(seed), FRAME, ys, CFG)
-        other[seed] = (np.asarray(ps.q[-1]), {k: _take(estimation.run_estimator(k, ps.scans, CFG.estimator)[1].params, -1)
+        ps = path_scans(surfaces.make_bspline(seed), FRAME, ys, CFG)
+        other[seed] = (np.asarray(ps.q[-1]), {k: _take(run_estimator(k, ps.scans, CFG.estimator)[1].params, -1)
                                                for k in ("quadratic", "rbfn")})
     out = {}
     for kind in KINDS:
@@ -228,7 +228,7 @@ def _select(inst, pushed):
 def _check_objective(inst, s, kind, idx):
     bad = [(inst["label"][i], solver.STATUS_NAMES[int(s["status"][i])]) for i in idx if s["status"][i] != 0]
     assert not bad, bad
-    ocp_ip = ref.get_solver(kind, N, ref._shape_of(kind, _take(inst["data"].surf, 0)), "ipopt")
+    ocp_ip = ref.get_solver(kind, N, ref.shape_of(kind, _take(inst["data"].surf, 0)), "ipopt")
     for i in idx:
         r = s["ipopt"][i]
         U, X = np.asarray(s["sol"].U[i]), np.asarray(s["sol"].X[i])

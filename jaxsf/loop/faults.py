@@ -23,7 +23,7 @@ derived from the run's sensor key, in this order:
 4. non-finite readings: each valid beam with probability ``nan_prob``
    becomes NaN, with probability ``inf_prob`` +inf (point and range), and
    *stays flagged valid*, as a faulty driver would report it: the estimator
-   must catch it (:func:`jaxsf.sensing.estimator.clean_points`);
+   must catch it (:func:`jaxsf.sensing.fit.clean_points`);
 5. misses: each valid beam with probability ``miss_prob``, and every beam
    whose true hit lies in the ``hole`` box (x_min, x_max, y_min, y_max),
    returns no point (valid False, zero point, range = laser range);
@@ -45,7 +45,8 @@ from typing import NamedTuple, Optional, Tuple
 import jax
 import jax.numpy as jnp
 
-from jaxsf.config import ExperimentConfig, _finite, _int_in, _positive, _tuple_of
+from jaxsf import validate
+from jaxsf.config import ExperimentConfig
 from jaxsf.robot import kinematics
 from jaxsf.sensing import laser as sensor
 from jaxsf.sensing.laser import Scan
@@ -81,10 +82,6 @@ class FaultParams(NamedTuple):
     step_y: jnp.ndarray  # () [m] surface-frame y of the step edge
 
 
-def _prob(name, v):
-    _positive(name, v, strict=False, upper=1.0)
-
-
 @dataclass(frozen=True)
 class FaultConfig:
     """Validated recipe of a run's sensor faults (defaults: none).
@@ -106,25 +103,25 @@ class FaultConfig:
     step_y: float = 0.0  # m
 
     def __post_init__(self):
-        _prob("miss_prob", self.miss_prob)
+        validate.probability("miss_prob", self.miss_prob)
         if self.hole is not None:
-            h = _tuple_of("hole", self.hole, 4)
+            h = validate.tuple_of("hole", self.hole, 4)
             if not (h[0] <= h[1] and h[2] <= h[3]):
                 raise ValueError(f"hole must be (x_min, x_max, y_min, y_max) with min <= max, got {h}")
             object.__setattr__(self, "hole", h)
-        _prob("nan_prob", self.nan_prob)
-        _prob("inf_prob", self.inf_prob)
+        validate.probability("nan_prob", self.nan_prob)
+        validate.probability("inf_prob", self.inf_prob)
         if self.nan_prob + self.inf_prob > 1.0:
             raise ValueError(f"nan_prob + inf_prob must be <= 1, got {self.nan_prob} + {self.inf_prob}")
-        _int_in("dropout_start", self.dropout_start, 0, 10**9)
-        _int_in("dropout_len", self.dropout_len, 0, 10**9)
-        _prob("outlier_frac", self.outlier_frac)
-        _positive("outlier_mag", self.outlier_mag, strict=False, upper=1.0)
-        _positive("noise_sigma", self.noise_sigma, strict=False, upper=0.1)
-        _finite("step_height", self.step_height)
+        validate.int_in("dropout_start", self.dropout_start, 0, 10**9)
+        validate.int_in("dropout_len", self.dropout_len, 0, 10**9)
+        validate.probability("outlier_frac", self.outlier_frac)
+        validate.positive("outlier_mag", self.outlier_mag, strict=False, upper=1.0)
+        validate.positive("noise_sigma", self.noise_sigma, strict=False, upper=0.1)
+        validate.finite("step_height", self.step_height)
         if not abs(self.step_height) <= 0.2:
             raise ValueError(f"step_height must be in [-0.2, 0.2] m, got {self.step_height!r}")
-        _finite("step_y", self.step_y)
+        validate.finite("step_y", self.step_y)
 
     def params(self) -> FaultParams:
         """The traced FaultParams of this recipe (float64 / int32 arrays)."""
