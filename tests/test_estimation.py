@@ -1,6 +1,5 @@
 """Estimator (eq. 6, docs/scenario.md, "Estimator"): buffer, quadratic and RBFN fits."""
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -179,24 +178,9 @@ def test_rbfn_converged_cost_matches_scipy(samples):
     assert agree + lower >= 45, sorted(rel)[-8:]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "n_iter"))
-def rbfn_cost_history(params, buffer, cfg, n_iter: int):
-    """Costs (n_iter + 1,) after 0..n_iter LM trials of :func:`jaxsf.sensing.fit.rbfn_fit`
-    (trials after convergence repeat the last cost) and the final RBFNParams:
-    drives the fit's own LM trial, so its monotonicity can be checked."""
-    st, evaluate, lo, hi = Fit._lm_setup(params, buffer, cfg)
-
-    def body(s, _):
-        s2 = Fit._lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor)
-        return s2, s2.cost
-
-    st2, costs = jax.lax.scan(body, st, None, length=n_iter)
-    return jnp.concatenate([st.cost[None], costs]), Fit.rbfn_unpack(st2.theta, cfg.n_rbf)
-
-
 def test_rbfn_cost_never_increases(samples):
     prev, bufs = samples
-    costs, final = jax.jit(jax.vmap(lambda p, b: rbfn_cost_history(p, b, EC, 40)))(prev, bufs)
+    costs, final = jax.jit(jax.vmap(lambda p, b: Fit.rbfn_cost_history(p, b, EC, 40)))(prev, bufs)
     c = np.asarray(costs)
     assert np.all(np.isfinite(c))
     assert np.all(np.diff(c, axis=1) <= 0.0)

@@ -72,7 +72,7 @@ def fig6(timing: Optional[Dict], path: str) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     if not (timing and timing.get("mpc")):
         ax.text(0.5, 0.3, "no single-instance timing: the sweep ran its runs batched\n"
-                "(claim 5 and Fig. 6 come from a run-by-run sweep, --lanes 1)",
+                "(claim 5 and Fig. 6 come from a run-by-run sweep, the CPU layout)",
                 transform=ax.transAxes, ha="center", va="center", fontsize=8,
                 bbox=dict(facecolor="white", edgecolor="0.6"))
         ax.set_xlim(0, 55)

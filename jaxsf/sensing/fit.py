@@ -337,6 +337,21 @@ def rbfn_converge(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, max_
     return rbfn_fit(params, buffer, cfg, max_iter)
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "n_iter"))
+def rbfn_cost_history(params: RBFNParams, buffer: Buffer, cfg: EstimatorConfig, n_iter: int):
+    """Costs (n_iter + 1,) after 0..n_iter LM trials of :func:`rbfn_fit`
+    (trials after convergence repeat the last cost) and the final RBFNParams:
+    drives the fit's own LM trial, so its monotonicity can be checked."""
+    st, evaluate, lo, hi = _lm_setup(params, buffer, cfg)
+
+    def body(s, _):
+        s2 = _lm_iteration(s, evaluate, lo, hi, cfg.lm_scale_floor)
+        return s2, s2.cost
+
+    st2, costs = jax.lax.scan(body, st, None, length=n_iter)
+    return jnp.concatenate([st.cost[None], costs]), rbfn_unpack(st2.theta, cfg.n_rbf)
+
+
 def rbfn_initial(scan: Scan, cfg: EstimatorConfig) -> RBFNParams:
     """The scenario's initial estimate: a = 0, eps = eps_init, centres at the xy of the
     first scan's points (n_rbf of them, evenly picked if n_beams != n_rbf);
