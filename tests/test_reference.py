@@ -139,3 +139,26 @@ def test_warm_start_and_quadratic(setup):
     rf = ref.solve(x1, "quadratic", params, frame, horizon=N, lam=1e-4)
     ri = ref.solve(x1, "quadratic", params, frame, horizon=N, lam=1e-4, solver="ipopt")
     assert np.max(np.abs(rf["u"][0] - ri["u"][0])) < 1e-5
+
+
+def test_compiled_fatrop_equals_the_virtual_machine_and_is_cached(setup, tmp_path, monkeypatch):
+    """FATROP with its functions compiled (``jit``) solves the OCP the virtual
+    machine does (objective to 1e-8 relative, inputs to 1e-6), and a second
+    build of the same OCP takes its object from the compiler cache
+    (jaxsf.reference.cc_cache) instead of compiling again."""
+    monkeypatch.setenv("JAXSF_CC_CACHE", str(tmp_path / "cc"))
+    monkeypatch.setenv("JAXSF_CC_CACHE_LOG", str(tmp_path / "log"))
+    s = setup["rotated"]
+    x0, frame, params = s["x0"], s["frame"], s["params"]["quadratic"]
+    N = 2
+    vm = ref.ReferenceOCP("quadratic", N, ())
+    first = ref.ReferenceOCP("quadratic", N, (), jit=True)
+    again = ref.ReferenceOCP("quadratic", N, (), jit=True)
+    log = (tmp_path / "log").read_text().split("\n")
+    assert [line.split()[0] for line in log if line] == ["miss", "hit"], log
+    r_vm = vm.solve(x0, params, frame)
+    for ocp in (first, again):
+        r = ocp.solve(x0, params, frame)
+        _check_solution(r, x0, N)
+        assert abs(r["obj"] - r_vm["obj"]) <= 1e-8 * abs(r_vm["obj"])
+        assert np.max(np.abs(r["u"] - r_vm["u"])) <= 1e-6

@@ -48,8 +48,10 @@ By default the whole NLP is one SX graph (``expand = True``), evaluated by
 CasADi's virtual machine: it builds in seconds.  ``jit=True`` instead builds
 an MX graph that calls one SX stage-cost function and compiles the solver's
 functions with the system C compiler (``gcc -O2``, CasADi's ``shell``
-compiler): each evaluation is several times faster, but a build takes
-minutes (cached per process).  Fully expanded SX *plus* jit is not offered:
+compiler): each evaluation is several times faster.  A build compiles for
+minutes the first time; the objects are kept on disk
+(:mod:`jaxsf.reference.cc_cache`), so later builds of the same OCP, in any
+process, take seconds (and builds are cached per process as well).  Fully expanded SX *plus* jit is not offered:
 the generated C file would hold every stage's Hessian inline, whose
 compilation costs far more than it saves.
 
@@ -61,6 +63,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
@@ -69,6 +72,7 @@ import casadi as ca
 import numpy as np
 
 from jaxsf.config import RobotConfig, ToolConfig
+from jaxsf.reference import cc_cache
 from jaxsf.reference.casadi_model import (
     KINDS,
     N_COMMON,
@@ -92,6 +96,20 @@ FATROP_BOUND_RELAX = 1e-8  # FATROP's fixed internal bound relaxation (see Refer
 # ---------------------------------------------------------------------------
 # The OCP solver
 # ---------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _in_fresh_dir():
+    """Run in a new temporary working directory (CasADi's jit writes its C
+    files there), then return to the previous one and remove it (the
+    shared library is loaded by then)."""
+    cwd = os.getcwd()
+    with tempfile.TemporaryDirectory(prefix="jaxsf_jit_") as d:
+        os.chdir(d)
+        try:
+            yield
+        finally:
+            os.chdir(cwd)
+
 
 @contextlib.contextmanager
 def _quiet_fd(enabled=True):
@@ -198,8 +216,13 @@ class ReferenceOCP:
 
         opts: Dict[str, Any] = {"expand": not self.jit, "print_time": False}
         if self.jit:
-            opts.update({"jit": True, "compiler": "shell",
-                         "jit_options": {"flags": ["-O2"], "verbose": False}})
+            # A fixed file name, written in a private folder (_in_fresh_dir):
+            # the same OCP then generates the same C source, which cc_cache
+            # recognises.
+            opts.update({"jit": True, "compiler": "shell", "jit_name": "jaxsf_ocp", "jit_temp_suffix": False,
+                         "jit_cleanup": False,
+                         "jit_options": {"compiler": cc_cache.compiler_command(), "flags": ["-O2"],
+                                         "verbose": False, "cleanup": False}})
         extra = dict(self.options or ())
         if self.solver == "fatrop":
             fo = {"tol": self.tol, "max_iter": self.max_iter, "print_level": 0,
@@ -217,7 +240,7 @@ class ReferenceOCP:
                            "warm_start_mult_bound_push": 1e-9})
             io.update(extra)
             opts["ipopt"] = io
-        with _quiet_fd():
+        with _quiet_fd(), _in_fresh_dir():
             self._S = ca.nlpsol("ref_" + self.solver, self.solver, nlp, opts)
 
         # bounds
