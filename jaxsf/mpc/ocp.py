@@ -18,9 +18,10 @@ import jax.numpy as jnp
 
 from jaxsf.config import RobotConfig, ToolConfig
 from jaxsf.mpc import tasks
+from jaxsf.robot.kinematics import N_JOINTS
 from jaxsf.surface.spline import SurfaceFrame
 
-NX, NU = 12, 6
+NX, NU = 2 * N_JOINTS, N_JOINTS  # state (q, qd), input qddot_ref
 
 
 class OCPData(NamedTuple):

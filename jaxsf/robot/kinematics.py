@@ -83,6 +83,8 @@ def joint_axes(q, robot: RobotConfig = RobotConfig(), tool: ToolConfig = ToolCon
     return T, prev[:, :3, 2], prev[:, :3, 3]
 
 
+N_JOINTS = 6  # the UR10's revolute joints: q, qd and the input u each have this many entries
+
 # Index grids that sort a pair / triple of joint indices (static).
 _IJ = np.indices((6, 6))
 _LO2, _HI2 = _IJ.min(axis=0), _IJ.max(axis=0)

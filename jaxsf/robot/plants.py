@@ -23,7 +23,7 @@ from typing import Callable, Dict, NamedTuple, Optional
 
 import jax.numpy as jnp
 
-from jaxsf.mpc.ocp import NU
+from jaxsf.robot.kinematics import N_JOINTS
 
 PLANT_KINDS = ("double_integrator", "mjx_ideal", "mjx_dynamic")
 
@@ -31,7 +31,7 @@ PLANT_KINDS = ("double_integrator", "mjx_ideal", "mjx_dynamic")
 def double_integrator_step(params, x, u, dt: float):
     """x+ = (q + dt qd + dt^2/2 u, qd + dt u) for x = (q, qd) (12,), u (6,)."""
     del params
-    q, qd = x[:NU], x[NU:]
+    q, qd = x[:N_JOINTS], x[N_JOINTS:]
     return jnp.concatenate([q + dt * qd + 0.5 * dt * dt * u, qd + dt * u])
 
 
@@ -51,7 +51,7 @@ class Plant(NamedTuple):
 
 def _no_torque(pstate):
     del pstate
-    return jnp.full((NU,), jnp.nan)
+    return jnp.full((N_JOINTS,), jnp.nan)
 
 
 _PLANTS: Dict[str, Plant] = {}
