@@ -135,7 +135,7 @@ def latency_row(model, N, cfg, spline, frame, args):
         rec = recs[k]
         tj.append(time_jax(loop, rec, args.repeats))
         ij.append(int(rec.stats.iterations))
-        cj.append(rec.status == solver.CONVERGED)
+        cj.append(rec.status == solver.SolveStatus.CONVERGED)
         t, r = fatrop_at(ocp, recs, k, frame, cfg.task, args.repeats)
         tf.append(t)
         itf.append(r["iterations"])
@@ -167,7 +167,7 @@ def realtime_rows(model, N, cfg, spline, frame, args, J_conv):
         m, p = percentiles([r.solve_s for r in recs])
         J = closed_loop_cost(recs)
         rows.append(dict(model=model, N=N, max_iter=k, J=J, J_converged=J_conv, J_ratio=J / J_conv,
-                         median_ms=m, p95_ms=p, steps_at_budget=int(np.sum(status == solver.MAX_ITER)),
+                         median_ms=m, p95_ms=p, steps_at_budget=int(np.sum(status == solver.SolveStatus.MAX_ITER)),
                          steps_fallback=int(sum(bool(r.log.fallback) for r in recs)),
                          max_abs_u=float(np.max(np.abs(u))), max_abs_qd=float(np.max(np.abs(x[:, 6:]))),
                          steps=len(recs)))
@@ -191,7 +191,7 @@ def batch_throughput(model, N, cfg, recs, batch: int, repeats: int):
         _, status, stats = jax.block_until_ready(f(data, warm))
         best = min(best, time.perf_counter() - t0)
     return dict(model=model, N=N, batch=batch, seconds=best, solves_per_s=batch / best,
-                converged=int(np.sum(np.asarray(status) == solver.CONVERGED)),
+                converged=int(np.sum(np.asarray(status) == solver.SolveStatus.CONVERGED)),
                 max_iterations=int(np.max(stats.iterations)), compile_and_first_s=t_compile)
 
 

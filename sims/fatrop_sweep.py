@@ -105,12 +105,12 @@ def fatrop_solver(static: sim.LoopStatic, surf):
                           dt=cfg.mpc.dt, robot=cfg.robot, tool=cfg.tool)
 
 
-def _status_code(r: Dict, max_iter: int) -> int:
+def _status_code(r: Dict, max_iter: int) -> solver.SolveStatus:
     """jaxsf status code of a FATROP result: CONVERGED on success, MAX_ITER at
     the iteration limit, NONFINITE for any other failure."""
     if r["success"]:
-        return solver.CONVERGED
-    return solver.MAX_ITER if r["iterations"] >= max_iter else solver.NONFINITE
+        return solver.SolveStatus.CONVERGED
+    return solver.SolveStatus.MAX_ITER if r["iterations"] >= max_iter else solver.SolveStatus.NONFINITE
 
 
 class LoopResult(NamedTuple):
@@ -170,7 +170,7 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
         r = ocp.solve(x0, data.surf, data.frame, data.task, warm=fwarm)
         t2 = time.perf_counter()
         code = _status_code(r, ocp.max_iter)
-        ok = code == solver.CONVERGED
+        ok = code == solver.SolveStatus.CONVERGED
         sol = solver.Solution(np.asarray(r["u"]), np.asarray(r["x"])[1:], zero(6), zero(6), zero(12), zero(12),
                               np.float64(0.0))
         stats = solver.Stats(np.int32(r["iterations"]), np.float64(r["kkt"]["ipopt_scaled"]),
@@ -178,7 +178,8 @@ def fatrop_closed_loop(static: sim.LoopStatic, run: sim.RunParams, n_steps: Opti
                              np.float64(r["obj"]), np.int32(0))
         # Any failure: a status safe_input does not accept, so it applies warm.U[0]
         # (the shifted previous plan's u_0) and the shifted plan is kept.
-        s, log = _finish(static, run, s, p, sol, np.int32(solver.CONVERGED if ok else solver.NONFINITE), stats)
+        applied = solver.SolveStatus.CONVERGED if ok else solver.SolveStatus.NONFINITE
+        s, log = _finish(static, run, s, p, sol, np.int32(applied), stats)
         log = jax.tree.map(np.asarray, log._replace(mpc_status=np.int32(code)))
         t_jax[k] = (t1 - t0) + (time.perf_counter() - t2)
         t_fat[k] = r["wall_time_s"]

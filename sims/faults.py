@@ -98,7 +98,7 @@ def table_rows(label, logs, cases, seeds, steps, cfg):
             "J_ratio_median": float(np.median(ratio)),
             "margin_u": float(cfg.robot.u_max - np.max(np.abs(u))),
             "margin_qd": float(cfg.robot.qd_max - np.max(np.abs(qd))),
-            "not_converged": int(np.sum(logs.mpc_status[sl] != solver.CONVERGED)),
+            "not_converged": int(np.sum(logs.mpc_status[sl] != solver.SolveStatus.CONVERGED)),
             "fallbacks": int(np.sum(logs.fallback[sl])),
             "empty_scans": int(np.sum(logs.est_status[sl] == estimation.EstimatorStatus.EMPTY_SCAN)),
             "gated": int(np.sum(logs.n_gated[sl])),

@@ -194,7 +194,7 @@ def fused(batch: int = 270, N: int = 50):
     import jax
     import jax.numpy as jnp
 
-    from jaxsf.mpc import solver
+    from jaxsf.mpc import riccati
     from jaxsf.mpc.fused import riccati_solve_fused
 
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(1), 4)
@@ -202,7 +202,7 @@ def fused(batch: int = 270, N: int = 50):
     Q = Q @ jnp.swapaxes(Q, -1, -2) / 12 + 0.1 * jnp.eye(12)
     q, r = jax.random.normal(k2, (batch, N, 12)), jax.random.normal(k4, (batch, N, 6))
     R = 0.5 + jax.random.uniform(k3, (batch, N, 6))
-    ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
+    ref = jax.jit(jax.vmap(lambda *a: riccati.riccati_solve(0.01, *a)))(Q, q, R, r)
     from jaxsf.config import SweepConfig
 
     # The sweep's batch: 30 problems of each of its 9 horizons, padded to N

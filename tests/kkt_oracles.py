@@ -1,5 +1,5 @@
 """A dense KKT solve of the barrier QP, the tests' oracle for the Riccati
-recursion (jaxsf.mpc.solver.riccati_solve) and its fused kernel."""
+recursion (jaxsf.mpc.riccati.riccati_solve) and its fused kernel."""
 import jax
 import jax.numpy as jnp
 
@@ -24,7 +24,7 @@ def condensing_matrix(dt: float, N: int):
 
 
 def condensed_solve(dt: float, Q, q, R, r):
-    """The barrier QP of :func:`jaxsf.mpc.solver.riccati_solve` (same arguments, same answer),
+    """The barrier QP of :func:`jaxsf.mpc.riccati.riccati_solve` (same arguments, same answer),
     solved by condensing the states out and factorising the dense reduced
     Hessian (6N x 6N):
 

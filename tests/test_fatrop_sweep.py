@@ -72,7 +72,8 @@ def test_fatrop_loop_follows_jax_loop(cfg, jax_log, store_dir):
     assert log is not None and log.x.shape == (STEPS, 12)
     # every solve converged on both sides; no fallback
     assert rec["fatrop_failures"] == 0 and rec["fallbacks"] == 0 and rec["failures"] == []
-    assert np.all(log.mpc_status == solver.CONVERGED) and np.all(jax_log.mpc_status == solver.CONVERGED)
+    assert np.all(log.mpc_status == solver.SolveStatus.CONVERGED)
+    assert np.all(jax_log.mpc_status == solver.SolveStatus.CONVERGED)
     assert rec["max_kkt"] <= cfg.mpc.tol
     dx = np.abs(log.x - jax_log.x)
     assert dx[:, :6].max() <= TOL_Q, dx[:, :6].max()

@@ -290,7 +290,7 @@ def test_faults_degrade_gracefully(faulty):
     for name in NAMES:
         lg = _case(logs, name)
         assert float(np.sum(lg.cost)) < 5.0 * j_clean, name
-        assert np.all(lg.mpc_status == solver.CONVERGED), (name, lg.mpc_status)
+        assert np.all(lg.mpc_status == solver.SolveStatus.CONVERGED), (name, lg.mpc_status)
         assert not np.any(lg.fallback), name
 
 
@@ -301,14 +301,15 @@ def test_poisoned_runs_are_safe_and_flagged(faulty, name):
     assert np.all(np.isfinite(lg.u)) and np.max(np.abs(lg.u)) <= U_MAX
     if name == "nan_task":  # a finite state: limits hold; every solve non-finite -> fallback
         _assert_safe(lg)
-        assert np.all(lg.mpc_status == solver.NONFINITE) and np.all(lg.fallback)
+        assert np.all(lg.mpc_status == solver.SolveStatus.NONFINITE) and np.all(lg.fallback)
     elif name == "impossible_start":  # IK fails (finite), the laser sees nothing; still within limits
         _assert_safe(lg)
         assert res > 1e-3, res
         assert np.all(lg.n_valid == 0) and np.all(lg.est_status[1:] == E.EstimatorStatus.EMPTY_SCAN)
     else:  # NaN surface: no start pose (NaN IK, q NaN), no solve starts, the input held at 0, at rest
         assert np.isnan(res), res
-        assert np.all(np.isin(lg.mpc_status, [solver.NONFINITE, solver.INFEASIBLE_START])) and np.all(lg.fallback)
+        assert np.all(np.isin(lg.mpc_status, [solver.SolveStatus.NONFINITE, solver.SolveStatus.INFEASIBLE_START]))
+        assert np.all(lg.fallback)
         assert np.all(lg.u == 0.0) and np.all(lg.x[:, 6:] == 0.0)
 
 
@@ -346,9 +347,9 @@ def test_solver_failure_forced_in_the_closed_loop():
     runs = [_run(0), _poisoned("nan_task")._replace(spline=make_bspline(0, CFG.surface))]
     logs = jax.tree.map(np.asarray, f(_stack(runs)))
     it1, nan = (jax.tree.map(lambda a, i=i: a[i], logs) for i in (0, 1))
-    assert np.all(it1.mpc_status == solver.MAX_ITER) and np.all(it1.mpc_iterations == 1)
+    assert np.all(it1.mpc_status == solver.SolveStatus.MAX_ITER) and np.all(it1.mpc_iterations == 1)
     assert not np.any(it1.fallback)
-    assert np.all(nan.mpc_status == solver.NONFINITE) and np.all(nan.fallback)
+    assert np.all(nan.mpc_status == solver.SolveStatus.NONFINITE) and np.all(nan.fallback)
     for lg in (it1, nan):
         _assert_safe(lg)
     # The robot still moves under max_iter = 1 (the iterate is used), and brakes/holds under NaN data.

@@ -58,7 +58,7 @@ def test_full_run_claim4(full_runs, model):
     applied inputs and the velocities within their limits."""
     log, _ = full_runs[model]
     assert log.u.shape == (600, 6)
-    assert np.all(log.mpc_status == solver.CONVERGED) and not np.any(log.fallback)
+    assert np.all(log.mpc_status == solver.SolveStatus.CONVERGED) and not np.any(log.fallback)
     assert np.max(np.abs(log.u)) <= CFG.robot.u_max and np.max(np.abs(log.x[:, 6:])) <= CFG.robot.qd_max
     assert np.max(log.mpc_kkt) <= CFG.mpc.tol
 
@@ -101,7 +101,7 @@ def test_long_ocp_at_a_recorded_state_matches_ipopt(full_runs, model, horizon):
     task = tasks.task_params(CFG.task)
     data = make_data(s.x, s.est.params, frame, task, horizon)
     sol, status, stats = _solve(horizon)(data, solver.cold_solution(horizon))
-    assert int(status) == solver.CONVERGED and float(stats.kkt) <= CFG.mpc.tol
+    assert int(status) == solver.SolveStatus.CONVERGED and float(stats.kkt) <= CFG.mpc.tol
     r = casadi_ocp.solve(np.asarray(s.x), model, params, frame, horizon=horizon, solver="ipopt", tol=1e-10,
                          task=CFG.task)
     assert r["success"], r.get("status")

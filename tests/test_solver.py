@@ -40,7 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as hst  # noqa: E402
 
-from jaxsf.mpc import ocp, solver, tasks
+from jaxsf.mpc import barrier, ocp, riccati, solver, tasks
 from jaxsf.sensing import laser as sensor
 from jaxsf.surface import spline as surfaces
 from jaxsf.config import ExperimentConfig  # noqa: E402
@@ -226,7 +226,7 @@ def _select(inst, pushed):
 
 
 def _check_objective(inst, s, kind, idx):
-    bad = [(inst["label"][i], solver.STATUS_NAMES[int(s["status"][i])]) for i in idx if s["status"][i] != 0]
+    bad = [(inst["label"][i], solver.SolveStatus(int(s["status"][i])).label) for i in idx if s["status"][i] != 0]
     assert not bad, bad
     ocp_ip = ref.get_solver(kind, N, ref.shape_of(kind, _take(inst["data"].surf, 0)), "ipopt")
     for i in idx:
@@ -348,7 +348,8 @@ def test_padded_horizon_equals_unpadded(small):
     w10 = jax.tree.map(lambda a: a if a.ndim == 1 else a[:, :10], w20)
     sp, cp, tp = batch_solve("ground_truth")(padded, w20)
     su, cu, tu = batch_solve("ground_truth", 10)(d10, w10)
-    assert np.all(np.asarray(cp) == solver.CONVERGED) and np.all(np.asarray(cu) == solver.CONVERGED)
+    assert np.all(np.asarray(cp) == solver.SolveStatus.CONVERGED)
+    assert np.all(np.asarray(cu) == solver.SolveStatus.CONVERGED)
     assert np.all(np.asarray(sp.U[:, 10:]) == 0.0)
     jp, ju = np.asarray(tp.objective), np.asarray(tu.objective)
     assert np.max(np.abs(jp - ju) / ju) < 1e-9, (jp, ju)
@@ -366,7 +367,7 @@ def test_poisoned_problem_leaves_batch_bit_identical(small):
     bad = data._replace(x0=x0, surf=data.surf._replace(coef=coef))
     sol, status, stats = batch_solve("ground_truth")(bad, warm)
     status = np.asarray(status)
-    assert status[0] == solver.NONFINITE and status[1] == solver.INFEASIBLE_START
+    assert status[0] == solver.SolveStatus.NONFINITE and status[1] == solver.SolveStatus.INFEASIBLE_START
     for a, b in zip(jax.tree.leaves((sol, stats)), jax.tree.leaves((s["sol"], s["stats"]))):
         assert np.array_equal(np.asarray(a)[2:], np.asarray(b)[2:])
     assert np.array_equal(status[2:], s["status"][2:])
@@ -391,7 +392,7 @@ def test_max_iter_gives_feasible_iterate(small):
     w = jax.tree.map(lambda a: jnp.broadcast_to(a, (len(idx),) + a.shape), solver.cold_solution(N))
     cfg1 = dataclasses.replace(CFG.mpc, max_iter=1)
     sol, status, stats = batch_solve("ground_truth", N, cfg1)(d, w)
-    assert np.all(np.asarray(status) == solver.MAX_ITER)
+    assert np.all(np.asarray(status) == solver.SolveStatus.MAX_ITER)
     assert np.all(np.asarray(stats.iterations) == 1)
     assert np.all(np.asarray(stats.kkt) > CFG.mpc.tol)
     st = _st("ground_truth")
@@ -420,7 +421,7 @@ def test_safe_input_limits(q, qd, u0, fb, status):
     u, used_fb = _SAFE(jnp.asarray(np.concatenate([q, qd])), jnp.asarray(u0), status, jnp.asarray(fb))
     u = np.asarray(u)
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= r.u_max)
-    use_sol = status in (solver.CONVERGED, solver.MAX_ITER) and np.all(np.isfinite(u0))
+    use_sol = status in (solver.SolveStatus.CONVERGED, solver.SolveStatus.MAX_ITER) and np.all(np.isfinite(u0))
     assert bool(used_fb) == (not use_sol)
     with np.errstate(invalid="ignore"):
         reach = np.isfinite(qd) & (np.abs(qd) <= r.qd_max + dt * r.u_max)
@@ -453,7 +454,7 @@ def _sequential_backtrack(phi, a_p, phi0, dphi, slack, max_ls):
 @given(max_ls=hst.integers(1, 14), width=hst.integers(1, 14), k_ok=hst.integers(0, 20),
        a_p=hst.floats(1e-6, 1.0), skip=hst.booleans(), noise=hst.booleans())
 def test_blocked_backtracking_takes_the_sequential_step(max_ls, width, k_ok, a_p, skip, noise):
-    """solver._backtrack with any block width picks the same (alpha, k) as
+    """barrier.backtrack with any block width picks the same (alpha, k) as
     the sequential loop, exactly (alpha = a_p 2^-k), on merit functions whose
     first acceptable trial is k_ok (beyond max_ls: none), with or without
     NaN/inf trials before it; a skipped problem gets k = max_ls."""
@@ -463,7 +464,7 @@ def test_blocked_backtracking_takes_the_sequential_step(max_ls, width, k_ok, a_p
     def phi(a):  # accept exactly from trial k_ok on (a <= a_p 2^-k_ok)
         return jnp.where(a <= a_p * 0.5 ** k_ok, -1.0, bad)
 
-    got_a, got_k = jax.jit(lambda a: solver._backtrack(phi, a, 0.0, -1e-300, 0.0, max_ls, width, jnp.asarray(skip)))(
+    got_a, got_k = jax.jit(lambda a: barrier.backtrack(phi, a, 0.0, -1e-300, 0.0, max_ls, width, jnp.asarray(skip)))(
         a_p)
     want_a, want_k = _sequential_backtrack(lambda a: float(phi(a)), a_p, 0.0, -1e-300, 0.0, max_ls)
     if skip:
@@ -498,12 +499,12 @@ def test_spd_solve_small_matches_numpy(n, m, seed, log_cond):
     H = (V * np.logspace(0.0, -log_cond, n)) @ V.T
     H = 0.5 * (H + H.T)
     rhs = rng.normal(size=(n, m))
-    x = np.asarray(jax.jit(solver.spd_solve_small)(jnp.asarray(H), jnp.asarray(rhs)))
+    x = np.asarray(jax.jit(riccati.spd_solve_small)(jnp.asarray(H), jnp.asarray(rhs)))
     ref = np.linalg.solve(H, rhs)
     assert np.max(np.abs(x - ref)) <= 1e3 * 1e-16 * 10.0 ** log_cond * np.max(np.abs(ref))
     if n >= 2:
         Hi = H - 2.0 * np.max(np.linalg.eigvalsh(H)) * np.outer(V[:, 0], V[:, 0])  # one negative eigenvalue
-        xi = np.asarray(solver.spd_solve_small(jnp.asarray(Hi), jnp.asarray(rhs)))
+        xi = np.asarray(riccati.spd_solve_small(jnp.asarray(Hi), jnp.asarray(rhs)))
         assert np.all(np.isnan(xi))
 
 
@@ -525,7 +526,7 @@ def test_riccati_equals_the_dense_condensed_solve(n):
     is 1e-9; both give a non-finite step when the reduced Hessian is
     indefinite (the solver's Gauss-Newton fallback test)."""
     rng = np.random.default_rng(11 + n)
-    dU1, dX1 = jax.jit(solver.riccati_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
+    dU1, dX1 = jax.jit(riccati.riccati_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
     rng = np.random.default_rng(11 + n)
     dU2, dX2 = jax.jit(kkt_oracles.condensed_solve, static_argnums=0)(0.01, *_random_lq(rng, n))
     for a, b in ((dU1, dU2), (dX1, dX2)):
@@ -546,7 +547,7 @@ def test_riccati_equals_the_dense_condensed_solve(n):
     assert np.max(np.abs(G @ ref_dU - np.asarray(dX2).ravel())) <= 1e-9 * np.max(np.abs(G @ ref_dU))
     rng = np.random.default_rng(3)
     bad = _random_lq(rng, n, indefinite=True)
-    assert not np.all(np.isfinite(np.asarray(solver.riccati_solve(0.01, *bad)[0])))
+    assert not np.all(np.isfinite(np.asarray(riccati.riccati_solve(0.01, *bad)[0])))
     assert not np.all(np.isfinite(np.asarray(kkt_oracles.condensed_solve(0.01, *bad)[0])))
 
 
@@ -561,7 +562,7 @@ def test_fused_riccati_kernel_equals_riccati(n):
     rng = np.random.default_rng(23 + n)
     probs = [_random_lq(rng, n) for _ in range(3)]
     Q, q, R, r = (jnp.stack(a) for a in zip(*probs))
-    ref = jax.jit(jax.vmap(lambda *a: solver.riccati_solve(0.01, *a)))(Q, q, R, r)
+    ref = jax.jit(jax.vmap(lambda *a: riccati.riccati_solve(0.01, *a)))(Q, q, R, r)
     got = jax.jit(jax.vmap(lambda *a: riccati_solve_fused(0.01, *a)))(Q, q, R, r)
     for a, b in zip(ref, got):
         a, b = np.asarray(a), np.asarray(b)
@@ -597,7 +598,7 @@ def test_fused_riccati_kernel_ragged_equals_padded():
     for a, b in zip(padded, ragged):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for i, (n, (_, own)) in enumerate(zip(ns, probs)):
-        ref = solver.riccati_solve(0.01, *(jnp.asarray(a) for a in own))
+        ref = riccati.riccati_solve(0.01, *(jnp.asarray(a) for a in own))
         for a, b in zip(ref, ragged):
             a, b = np.asarray(a), np.asarray(b)[i, :n]
             assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))

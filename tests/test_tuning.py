@@ -18,7 +18,7 @@ from jax.flatten_util import ravel_pytree
 from jaxsf import tuning
 from jaxsf.config import ExperimentConfig, TaskConfig
 from jaxsf.loop import closed_loop as sim
-from jaxsf.mpc import implicit, ocp, solver, tasks
+from jaxsf.mpc import barrier, implicit, ocp, solver, tasks
 from jaxsf.surface import spline as surfaces
 
 jax.config.update("jax_enable_x64", True)
@@ -55,13 +55,13 @@ def _unrolled_newton(st, data, sol, iters):
     (1 step: 52 s to compile on the 2-core CPU, 3 steps: 105 s)."""
     c = CFG.mpc.obj_scale * st.dt
     bnds = ocp.bounds(st.robot)
-    sl = solver._slacks(sol.U, sol.X, bnds, data.mask)
+    sl = barrier.slacks(sol.U, sol.X, bnds, data.mask)
     mus = [jax.lax.stop_gradient(z * s) for z, s in zip((sol.zl_u, sol.zu_u, sol.zl_x, sol.zu_x), sl)]
 
     def phi(u):
         U = u.reshape(sol.U.shape)
         X = ocp.rollout(data.x0, U, st.dt)
-        s = solver._slacks(U, X, bnds, data.mask)
+        s = barrier.slacks(U, X, bnds, data.mask)
         return c * ocp.objective(st, data, U, X) / st.dt - sum(jnp.sum(m * jnp.log(si)) for m, si in zip(mus, s))
 
     u = jax.lax.stop_gradient(sol.U.reshape(-1))
@@ -81,7 +81,7 @@ def test_implicit_matches_unrolled_newton(case):
     would not match."""
     st, data = _ocp_case(case)
     sol, status, _ = solver.solve(st, CFG.mpc, data, solver.cold_solution(N_OCP))
-    assert int(status) == solver.CONVERGED
+    assert int(status) == solver.SolveStatus.CONVERGED
     assert float(jnp.max(jnp.abs(sol.U))) > 0.999 * CFG.robot.u_max  # an input bound is active
     rU = jax.random.normal(jax.random.PRNGKey(0), sol.U.shape)
     rX = jax.random.normal(jax.random.PRNGKey(1), sol.X.shape)

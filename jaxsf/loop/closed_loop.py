@@ -111,7 +111,7 @@ class StepLog(NamedTuple):
     u: jnp.ndarray  # (6,) applied input u_k
     e: jnp.ndarray  # (5,) true task errors e_true(x_{k+1})
     cost: jnp.ndarray  # () dt [e^T W e + lam u^T u], Table I weights
-    mpc_status: jnp.ndarray  # () solver status code
+    mpc_status: jnp.ndarray  # () solver status (a SolveStatus value)
     mpc_iterations: jnp.ndarray  # ()
     mpc_kkt: jnp.ndarray  # ()
     mpc_objective: jnp.ndarray  # () the MPC's own (predicted) objective
@@ -301,7 +301,7 @@ class RunSummary(NamedTuple):
     max_abs_u: jnp.ndarray  # ()
     max_abs_qd: jnp.ndarray  # ()
     max_abs_q: jnp.ndarray  # ()
-    status_counts: jnp.ndarray  # (4,) steps per solver status code
+    status_counts: jnp.ndarray  # (4,) steps per solver status, indexed by SolveStatus value
     fallbacks: jnp.ndarray  # () steps that applied the fallback input
     mean_iterations: jnp.ndarray  # ()
     max_iterations: jnp.ndarray  # ()
@@ -317,7 +317,7 @@ def summarize(log: StepLog, follow_step: int) -> RunSummary:
     """Metrics from a StepLog with a leading step axis; ``follow_step``
     (static, :attr:`jaxsf.config.SimConfig.follow_step`) is the first step
     counted in J_follow."""
-    codes = jnp.arange(4)
+    codes = jnp.arange(len(solver.SolveStatus))
     return RunSummary(
         J=jnp.sum(log.cost),
         J_follow=jnp.sum(log.cost[follow_step:]),

@@ -2,7 +2,7 @@
 
 Why a kernel
 ------------
-:func:`jaxsf.mpc.solver.riccati_solve` is O(N) work but N *sequential* stages;
+:func:`jaxsf.mpc.riccati.riccati_solve` is O(N) work but N *sequential* stages;
 on a GPU each stage of a ``lax.scan`` costs several kernel launches.  Here
 the whole recursion of one problem (backward sweep, then forward
 substitution) is *one* Triton program: its blocks live in registers, the
@@ -19,12 +19,12 @@ and steps are exactly zero).  The double integrator's A = [[I, dt I],
 matrix products left are G^T K, written as broadcast-multiply-sum over a
 3-D block (no ``tl.dot``: float64 MMA shapes are restrictive and the blocks
 are tiny); the 6 x 6 solve is the same pivot-free Gauss-Jordan elimination
-as :func:`jaxsf.mpc.solver.spd_solve_small` (pivots of the LDL^T factorisation:
+as :func:`jaxsf.mpc.riccati.spd_solve_small` (pivots of the LDL^T factorisation:
 all positive exactly when H is positive definite; a non-positive pivot
 gives NaN, which the solver tests for).
 
 Off a GPU the kernel runs in Pallas' interpreter (plain JAX ops), which is
-how the CPU tests check it against :func:`jaxsf.mpc.solver.riccati_solve`; it is
+how the CPU tests check it against :func:`jaxsf.mpc.riccati.riccati_solve`; it is
 slow there and only meant for checking.
 """
 from __future__ import annotations
@@ -90,7 +90,7 @@ def _kernel(*refs, n: int, dt: float, barrier, ragged: bool):
     """The Riccati recursion of one problem on 8 x 8 blocks (position and
     velocity halves of the state, each 6 padded to 8; the input 6 padded to
     8), with A and B applied as the block sums of
-    :func:`jaxsf.mpc.solver.riccati_solve`: the only products left are G^T K
+    :func:`jaxsf.mpc.riccati.riccati_solve`: the only products left are G^T K
     (four 8 x 8 x 8).
 
     Q (N, 4, 8, 8) holds the blocks (qq, qv, vq, vv) of Q_k, q (N, 2, 8) the
@@ -184,7 +184,7 @@ def _on_gpu() -> bool:
 
 @functools.partial(jax.jit, static_argnames=("dt", "num_warps", "interpret"))
 def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=None, n_active=None):
-    """The barrier QP of :func:`jaxsf.mpc.solver.riccati_solve` (same arguments,
+    """The barrier QP of :func:`jaxsf.mpc.riccati.riccati_solve` (same arguments,
     same answer up to round-off), solved by one Pallas kernel.
 
     Q (N, 12, 12), q (N, 12) for x_1..x_N; R (N, 6), r (N, 6) for
@@ -193,8 +193,8 @@ def riccati_solve_fused(dt: float, Q, q, R, r, num_warps: int = 2, interpret=Non
     ``interpret`` (static): run in Pallas' interpreter; None = off a GPU.
     ``n_active``: None, or a () int in 1..N (may be traced): the stages
     k < n_active are the problem's own and the rest padding, which must be
-    as :mod:`jaxsf.mpc.solver` builds it (Q = 0, q = 0, R = 1, r = 0).  The
-    backward sweep then visits only the active stages (in a batch of mixed
+    as :func:`jaxsf.mpc.barrier.newton_step` builds it (Q = 0, q = 0, R = 1,
+    r = 0).  The backward sweep then visits only the active stages (in a batch of mixed
     horizons, a program's work is its own horizon's, not the longest); the
     answer is the padded sweep's to the bit.
     Returns dU (N, 6), dX (N, 12).

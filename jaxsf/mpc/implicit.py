@@ -28,7 +28,7 @@ system  R_y^T a = (w_bar, 0)  is one equality-constrained LQ problem,
 
     min_v 1/2 v^T K v - w_bar^T v   s.t.  v_{k+1} = A v_k + B v_u,k,  v_0 = 0,
 
-solved by :func:`jaxsf.mpc.solver.riccati_solve`; nu is its costate.  Then
+solved by :func:`jaxsf.mpc.riccati.riccati_solve`; nu is its costate.  Then
 p_bar = -R_p^T a:  theta_bar = -grad_theta( v . c grad_w F(w, theta) )
 (a Hessian-vector product) and  x0_bar = A^T nu_0  (x0 enters only x_1 = A x0 + B u_0).
 
@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsf.config import MPCConfig
-from jaxsf.mpc import ocp as ocp_mod, solver
+from jaxsf.mpc import barrier, ocp as ocp_mod, riccati, solver, tasks
 from jaxsf.mpc.ocp import OCPData, OCPStatic
 
 
@@ -82,7 +82,7 @@ def adjoint(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution, 
     c = cfg.obj_scale * st.dt
     m = data.mask[:, None]
     act = m > 0
-    sl_u, su_u, sl_x, su_x = solver._slacks(sol.U, sol.X, ocp_mod.bounds(st.robot), data.mask)
+    sl_u, su_u, sl_x, su_x = barrier.slacks(sol.U, sol.X, ocp_mod.bounds(st.robot), data.mask)
     sig_u = jnp.where(act, sol.zl_u / sl_u + sol.zu_u / su_u, 0.0)
     sig_x = jnp.where(act, sol.zl_x / sl_x + sol.zu_x / su_x, 0.0)
     # Padding stages: R = 1 as in the solver (their inputs are pinned at 0).
@@ -92,17 +92,17 @@ def adjoint(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution, 
     H_gn = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", Je, m * w, Je)
 
     def stage_hess(x, mk):
-        f = lambda xx: c * mk * jnp.sum(w * ocp_mod.tasks.task_errors(  # noqa: E731
+        f = lambda xx: c * mk * jnp.sum(w * tasks.task_errors(  # noqa: E731
             xx, st.kind, data.surf, data.frame, data.task, st.robot, st.tool) ** 2)
         H = jax.hessian(f)(x)
         return 0.5 * (H + H.T)
 
     Sig = jax.vmap(jnp.diag)(sig_x)
     Q_gn = H_gn + Sig
-    dU_gn, dX_gn = solver.riccati_solve(st.dt, Q_gn, -X_bar, R, -U_bar)
+    dU_gn, dX_gn = riccati.riccati_solve(st.dt, Q_gn, -X_bar, R, -U_bar)
     if hessian == "exact":
         Q_ex = jax.vmap(stage_hess)(sol.X, data.mask) + Sig
-        dU_ex, dX_ex = solver.riccati_solve(st.dt, Q_ex, -X_bar, R, -U_bar)
+        dU_ex, dX_ex = riccati.riccati_solve(st.dt, Q_ex, -X_bar, R, -U_bar)
         ok = jnp.all(jnp.isfinite(dU_ex)) & jnp.all(jnp.isfinite(dX_ex))
     elif hessian == "gauss_newton":
         Q_ex, dU_ex, dX_ex, ok = Q_gn, dU_gn, dX_gn, jnp.asarray(False)
@@ -113,7 +113,7 @@ def adjoint(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution, 
     v_X = jnp.where(ok, dX_ex, dX_gn)
     # Costates from the X rows of K v + G^T nu = X_bar:
     # nu_{k-1} = (X_bar - Q v_X)_k + A^T nu_k, nu_N = 0.
-    _, lam = solver._reduced_gradient(st.dt, jnp.zeros_like(U_bar), X_bar - jnp.einsum("nij,nj->ni", Q, v_X))
+    _, lam = riccati.reduced_gradient(st.dt, jnp.zeros_like(U_bar), X_bar - jnp.einsum("nij,nj->ni", Q, v_X))
     return v_U, v_X, lam[0], ok
 
 
@@ -124,10 +124,14 @@ def _attach(st: OCPStatic, cfg: MPCConfig, data: OCPData, sol: solver.Solution):
 
 
 def _attach_fwd(st, cfg, data, sol):
+    """Forward pass of :func:`_attach`: its outputs, and (data, sol) as residuals."""
     return (sol.U, sol.X), (data, sol)
 
 
 def _attach_bwd(st, cfg, res, ct):
+    """Backward pass of :func:`_attach`: the cotangents of (data, sol) for
+    cotangents ct = (U_bar (N, 6), X_bar (N, 12)); p_bar = -R_p^T a of the
+    module docstring for ``data``, zero for ``sol``."""
     data, sol = res
     U_bar, X_bar = ct
     v_U, v_X, nu0, _ = adjoint(st, cfg, data, sol, U_bar, X_bar)
