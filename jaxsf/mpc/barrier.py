@@ -19,7 +19,7 @@ slacks are 1, their steps exactly zero.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +29,23 @@ from jaxsf.mpc import ocp as ocp_mod
 from jaxsf.mpc.ocp import NU, NX, OCPData, OCPStatic
 from jaxsf.mpc.riccati import qp_step, reduced_gradient
 
-if TYPE_CHECKING:
-    from jaxsf.mpc.solver import Solution
+class Solution(NamedTuple):
+    """Primal-dual solution, fixed shape for a static horizon N.
+
+    U (N, 6) inputs u_0..u_{N-1} [rad/s^2]; X (N, 12) states x_1..x_N
+    (q [rad], qd [rad/s]); zl_u, zu_u (N, 6) and zl_x, zu_x (N, 12) bound
+    multipliers of the scaled problem (>= 0, zero on padding stages);
+    mu () the barrier parameter reached.
+    """
+
+    U: jnp.ndarray
+    X: jnp.ndarray
+    zl_u: jnp.ndarray
+    zu_u: jnp.ndarray
+    zl_x: jnp.ndarray
+    zu_x: jnp.ndarray
+    mu: jnp.ndarray
+
 
 # IPOPT's constants (Wachter & Biegler 2006).
 _KAPPA_EPS = 10.0

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 from jaxsf import runtime
 from jaxsf.config import MPCConfig
 from jaxsf.mpc import barrier, ocp as ocp_mod
-from jaxsf.mpc.barrier import IPState, Problem
+from jaxsf.mpc.barrier import IPState, Problem, Solution
 from jaxsf.mpc.ocp import NU, NX, OCPData, OCPStatic
 
 
@@ -83,24 +83,6 @@ class SolveStatus(enum.IntEnum):
 
 
 _BOUND_PUSH = 1e-3  # relative push of the warm start into the interior
-
-
-class Solution(NamedTuple):
-    """Primal-dual solution, fixed shape for a static horizon N.
-
-    U (N, 6) inputs u_0..u_{N-1} [rad/s^2]; X (N, 12) states x_1..x_N
-    (q [rad], qd [rad/s]); zl_u, zu_u (N, 6) and zl_x, zu_x (N, 12) bound
-    multipliers of the scaled problem (>= 0, zero on padding stages);
-    mu () the barrier parameter reached.
-    """
-
-    U: jnp.ndarray
-    X: jnp.ndarray
-    zl_u: jnp.ndarray
-    zu_u: jnp.ndarray
-    zl_x: jnp.ndarray
-    zu_x: jnp.ndarray
-    mu: jnp.ndarray
 
 
 class Stats(NamedTuple):
