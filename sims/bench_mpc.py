@@ -80,6 +80,16 @@ def percentiles(t):
     return float(np.median(t)), float(np.percentile(t, 95))
 
 
+FATROP_MODES = ("compiled", "vm", "both")
+
+
+def fatrop_modes(choice: str):
+    """The FATROP builds to time, primary first: ``compiled`` (CasADi jit,
+    C compiled once and cached on disk, jaxsf.reference.cc_cache), ``vm``
+    (CasADi's virtual machine), or both."""
+    return ("compiled", "vm") if choice == "both" else (choice,)
+
+
 def time_jax(loop: SteppedLoop, rec, repeats: int):
     best = np.inf
     for _ in range(repeats):
@@ -126,33 +136,39 @@ def latency_row(model, N, cfg, spline, frame, args):
     idx = sample_steps(args.loop_steps, args.steps)
     ref = _ref()
     shape = ref.shape_of(model, recs[0].data.surf)
-    t0 = time.perf_counter()
-    ocp = ref.get_solver(model, N, shape, "fatrop", tol=cfg.mpc.tol, obj_scale=cfg.mpc.obj_scale,
-                         jit=args.fatrop_jit)
-    t_build = time.perf_counter() - t0
-    tj, ij, cj, tf, itf, cf, dobj = [], [], [], [], [], [], []
+    tj, ij, cj = [], [], []
     for k in idx:
         rec = recs[k]
         tj.append(time_jax(loop, rec, args.repeats))
         ij.append(int(rec.stats.iterations))
         cj.append(rec.status == solver.SolveStatus.CONVERGED)
-        t, r = fatrop_at(ocp, recs, k, frame, cfg.task, args.repeats)
-        tf.append(t)
-        itf.append(r["iterations"])
-        cf.append(bool(r["success"]))
-        oj = float(rec.stats.objective)
-        dobj.append((oj - r["obj"]) / abs(r["obj"]))
     jm, jp = percentiles(tj)
-    fm, fp = percentiles(tf)
-    return dict(model=model, N=N, n_samples=len(idx), jax_median_ms=jm, jax_p95_ms=jp,
-                jax_iters=float(np.mean(ij)), jax_converged=int(np.sum(cj)),
-                fatrop_median_ms=fm, fatrop_p95_ms=fp, fatrop_iters=float(np.mean(itf)),
-                fatrop_converged=int(np.sum(cf)), ratio_median=jm / fm, ratio_p95=jp / fp,
-                obj_rel_diff_jax_minus_fatrop_max=float(np.max(dobj)),
-                obj_rel_diff_jax_minus_fatrop_min=float(np.min(dobj)),
-                J=closed_loop_cost(recs), loop_steps=args.loop_steps,
-                jax_all_steps_median_ms=percentiles([r.solve_s for r in recs])[0],
-                loop_wall_s=t_loop, fatrop_build_s=t_build), recs
+    row = dict(model=model, N=N, n_samples=len(idx), jax_median_ms=jm, jax_p95_ms=jp,
+               jax_iters=float(np.mean(ij)), jax_converged=int(np.sum(cj)), J=closed_loop_cost(recs),
+               loop_steps=args.loop_steps, jax_all_steps_median_ms=percentiles([r.solve_s for r in recs])[0],
+               loop_wall_s=t_loop)
+    for mode in fatrop_modes(args.fatrop):
+        # "compiled" is the primary comparison (fields fatrop_*); the virtual machine's are fatrop_vm_*.
+        pre = "fatrop" if mode == fatrop_modes(args.fatrop)[0] else f"fatrop_{mode}"
+        t0 = time.perf_counter()
+        ocp = ref.get_solver(model, N, shape, "fatrop", tol=cfg.mpc.tol, obj_scale=cfg.mpc.obj_scale,
+                             jit=mode == "compiled")
+        t_build = time.perf_counter() - t0
+        tf, itf, cf, dobj = [], [], [], []
+        for k in idx:
+            t, r = fatrop_at(ocp, recs, k, frame, cfg.task, args.repeats)
+            tf.append(t)
+            itf.append(r["iterations"])
+            cf.append(bool(r["success"]))
+            oj = float(recs[k].stats.objective)
+            dobj.append((oj - r["obj"]) / abs(r["obj"]))
+        fm, fp = percentiles(tf)
+        row.update({f"{pre}_mode": mode, f"{pre}_median_ms": fm, f"{pre}_p95_ms": fp,
+                    f"{pre}_iters": float(np.mean(itf)), f"{pre}_converged": int(np.sum(cf)),
+                    f"{pre}_build_s": t_build, f"ratio_median_{mode}": jm / fm, f"ratio_p95_{mode}": jp / fp,
+                    f"obj_rel_diff_jax_minus_{pre}_max": float(np.max(dobj)),
+                    f"obj_rel_diff_jax_minus_{pre}_min": float(np.min(dobj))})
+    return row, recs
 
 
 def realtime_rows(model, N, cfg, spline, frame, args, J_conv):
@@ -196,16 +212,25 @@ def batch_throughput(model, N, cfg, recs, batch: int, repeats: int):
 
 
 def print_latency(rows):
-    h = (f"{'model':<13}{'N':>3} | {'jax med':>8}{'p95':>8}{'it':>6}{'conv':>6} | "
-         f"{'fatrop med':>10}{'p95':>8}{'it':>6}{'conv':>6} | {'ratio':>6}{'ratio95':>8} | {'dobj max':>9}")
+    """The latency table: jaxsf, then each FATROP build timed (primary first)."""
+    if not rows:
+        return
+    pres = [k[:-len("_mode")] for k in rows[0] if k.endswith("_mode")]
+    h = f"{'model':<13}{'N':>3} | {'jax med':>8}{'p95':>8}{'it':>6}{'conv':>6}"
+    for pre in pres:
+        h += f" | {rows[0][pre + '_mode'] + ' med':>13}{'p95':>8}{'it':>6}{'conv':>6}{'ratio':>7}{'ratio95':>8}{'dobj max':>9}"
     print(h)
     print("-" * len(h))
     for r in rows:
         n = r["n_samples"]
-        print(f"{r['model']:<13}{r['N']:>3} | {r['jax_median_ms']:>8.2f}{r['jax_p95_ms']:>8.2f}"
-              f"{r['jax_iters']:>6.1f}{r['jax_converged']:>3}/{n:<2} | {r['fatrop_median_ms']:>10.2f}"
-              f"{r['fatrop_p95_ms']:>8.2f}{r['fatrop_iters']:>6.1f}{r['fatrop_converged']:>3}/{n:<2} | "
-              f"{r['ratio_median']:>6.2f}{r['ratio_p95']:>8.2f} | {r['obj_rel_diff_jax_minus_fatrop_max']:>9.1e}")
+        line = (f"{r['model']:<13}{r['N']:>3} | {r['jax_median_ms']:>8.2f}{r['jax_p95_ms']:>8.2f}"
+                f"{r['jax_iters']:>6.1f}{r['jax_converged']:>3}/{n:<2}")
+        for pre in pres:
+            mode = r[pre + "_mode"]
+            line += (f" | {r[pre + '_median_ms']:>13.2f}{r[pre + '_p95_ms']:>8.2f}{r[pre + '_iters']:>6.1f}"
+                     f"{r[pre + '_converged']:>3}/{n:<2}{r['ratio_median_' + mode]:>7.2f}{r['ratio_p95_' + mode]:>8.2f}"
+                     f"{r['obj_rel_diff_jax_minus_' + pre + '_max']:>9.1e}")
+        print(line)
 
 
 def main(argv=None):
@@ -222,8 +247,10 @@ def main(argv=None):
     ap.add_argument("--rt-horizons", type=int, nargs="*", default=None, help="default: --horizons")
     ap.add_argument("--batch", type=int, default=270)
     ap.add_argument("--batch-horizon", type=int, default=50)
-    ap.add_argument("--fatrop-jit", action="store_true",
-                    help="CasADi jit (C compile) for FATROP's functions; builds take minutes")
+    ap.add_argument("--fatrop", default="compiled", choices=FATROP_MODES,
+                    help="FATROP's functions compiled to C (default; the first build of an OCP compiles for "
+                         "minutes, later ones load the cached objects), run by CasADi's virtual machine, or both "
+                         "(both timed on the same states)")
     ap.add_argument("--batch-only", action="store_true",
                     help="only the batched throughput (no FATROP, no casadi needed; e.g. on a GPU)")
     ap.add_argument("--batch-models", nargs="*", default=None, help="models for the throughput (default: first of --models)")
@@ -243,7 +270,7 @@ def main(argv=None):
     print(f"load average at start: {info['loadavg']}")
     print(f"surface {args.seed}; closed loop {args.loop_steps} steps; {args.steps} timed steps per trajectory; "
           f"tol {cfg.mpc.tol} on the objective x {cfg.mpc.obj_scale:g} (jaxsf and FATROP); FATROP "
-          f"{'jit (gcc -O2)' if args.fatrop_jit else 'non-jit (CasADi SX virtual machine, expand=True)'}, "
+          f"{' and '.join({'compiled': 'compiled (gcc -O2)', 'vm': 'CasADi virtual machine (SX, expand=True)'}[m] for m in fatrop_modes(args.fatrop))}, "
           f"warm start primal only, time = wall time of the CasADi call; best of {args.repeats}")
     rows, rt, records = [], [], {}
     for model in ([] if args.batch_only else args.models):
@@ -254,7 +281,8 @@ def main(argv=None):
             records[(model, N)] = recs
             print(f"  done {model} N={N}: jax {row['jax_median_ms']:.2f} ms, fatrop {row['fatrop_median_ms']:.2f} ms,"
                   f" load {row['loadavg'][0]:.2f}", flush=True)
-    print("\nLatency per solve [ms] (converged; conv = converged/timed steps; dobj = max (J_jax - J_fatrop)/J_fatrop)")
+    print("\nLatency per solve [ms] (conv = converged/timed steps; ratio = jaxsf / FATROP; "
+          "dobj = max (J_jax - J_fatrop)/J_fatrop); FATROP build times [s] are in the JSON (*_build_s)")
     print_latency(rows)
     for model in rt_models:
         for N in rt_horizons:
