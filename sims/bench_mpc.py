@@ -1,7 +1,8 @@
 """MPC latency along closed-loop trajectories: jaxsf's SQP against FATROP.
 
 ``python -m sims.bench_mpc [--horizons N ...] [--models M ...] [--steps K]
-[--loop-steps S] [--out DIR]`` prints, and writes as ``DIR/bench_mpc.json``:
+[--loop-steps S] [--fatrop compiled|vm|both] [--out DIR]`` prints, and writes
+as ``DIR/bench_mpc.json``:
 
 1. **Latency table.**  For every model and horizon the JAX closed loop
    (surface ``--seed``, ``S`` steps) is stepped with
@@ -14,7 +15,11 @@
    objective, docs/scenario.md, "Convergence") solves it warm-started from *its own*
    shifted solution of the previous step (FATROP first solves step k - 1,
    untimed, from the JAX warm start of that step).  FATROP's time is the
-   wall time of the CasADi call (its own fastest of ``--repeats``).
+   wall time of the CasADi call (its own fastest of ``--repeats``).  FATROP's
+   functions are compiled to C by default, as a user of the paper's stack
+   gets them (the objects are cached on disk, jaxsf.reference.cc_cache, and
+   the build time is reported apart); ``--fatrop vm`` runs them by CasADi's
+   virtual machine instead, ``--fatrop both`` times both on the same states.
    Reported: median and 95th percentile [ms], mean iterations, converged
    counts, the largest relative objective difference, ratio of medians
    jaxsf / FATROP.
