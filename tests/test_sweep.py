@@ -216,12 +216,11 @@ def test_plan_and_tasks_mixed():
 
 @pytest.mark.parametrize("model,n,n_pad", [("ground_truth", 1, 5), ("rbfn", 2, 5)])
 def test_padded_closed_loop_equals_unpadded(model, n, n_pad):
-    """A run of horizon n in a program padded to n_pad stages (strategies
-    "pad" and "bucket") is the n-stage closed loop: 50 steps equal to 1e-10
-    in x and 1e-8 in u, with the same solver iterations.  (Measured: at
-    most 1.2e-13 and 2.4e-11.  Before the shift repeated the last *active*
-    stage, the padded N = 1 run was warm-started from a padding stage:
-    |du| 0.94 by step 50 and 57 % more iterations.)"""
+    """A run of horizon n in a program padded to n_pad stages (both
+    layouts pad) is the n-stage closed loop: 50 steps equal to 1e-10 in x
+    and 1e-8 in u, with the same solver iterations.  A warm start taken from
+    a padding stage instead of the last active one (solver.shift) misses
+    these bounds by orders of magnitude."""
     cfg = jaxsf.default_config()
     spline, frame = make_bspline(0, cfg.surface), surface_frame(cfg.surface)
     run = sim.make_run(spline, frame, cfg, n, seed=0)
@@ -256,7 +255,7 @@ def test_batched_sweep_equals_unbatched_program(model):
     """The vmapped sweep against the plain (unbatched) jitted closed loop, a
     different XLA program: equal to 1e-9 over 30 steps.  (The RBFN is left out:
     its fit takes discrete accept/re-seed decisions, and round-off differences
-    between the two programs flip one after ~15 steps; see the issue notes.)"""
+    between the two programs flip one after ~15 steps, docs/scenario.md, "Sensitivity".)"""
     cfg = _cfg(0.3)
     sweep = jaxsf.SweepConfig(seeds=(3,), models=(model,), horizons=(2, 5))
     (group,) = sw.plan(sweep, cfg, True)
