@@ -181,7 +181,7 @@ def main(argv=None):
     runtime.setup()
     args = _parse(sys.argv[1:] if argv is None else argv)
     import jaxsf
-    from jaxsf.sweep.execute import atomic_write_bytes
+    from jaxsf.sweep import atomic_write_bytes
 
     try:
         if args.steps < 1:

@@ -73,7 +73,7 @@ def plot_curve(history, path, title):
 
 
 def _device_peak() -> str:
-    from jaxsf.report.tables import device_memory
+    from jaxsf.runtime import device_memory
 
     peak = device_memory().get("peak_bytes_in_use")
     return "" if peak is None else f", peak device memory {peak / 2**20:.0f} MiB"

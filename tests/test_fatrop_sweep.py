@@ -21,7 +21,7 @@ from jaxsf.loop import closed_loop as sim  # noqa: E402
 from jaxsf.mpc import solver  # noqa: E402
 from jaxsf.config import ExperimentConfig  # noqa: E402
 from jaxsf.surface.spline import make_bspline, surface_frame  # noqa: E402
-from jaxsf.sweep.execute import RunKey, RunStore, config_fingerprint  # noqa: E402
+from jaxsf.sweep import RunKey, RunStore, config_fingerprint  # noqa: E402
 from sims import fatrop_sweep as fs  # noqa: E402
 
 KEY = RunKey(0, "ground_truth", 5)

@@ -133,3 +133,26 @@ def test_no_development_history_in_the_tree(top):
                 if HISTORY.search(line):
                     hits.append(f"{os.path.relpath(p, REPO)}:{i}: {line.strip()[:100]}")
     assert not hits, "\n".join(hits)
+
+
+def test_every_import_of_the_projects_modules_resolves():
+    """Each ``from M import N`` of a jaxsf/sims/tests module, inside
+    functions included (lazy imports run only on their path), names a
+    module or an attribute that exists."""
+    import importlib
+
+    bad = []
+    for name, path in MODULES.items():
+        for node in ast.walk(_tree(path)):
+            if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0
+                    and node.module.split(".")[0] in TOP):
+                continue
+            try:
+                mod = importlib.import_module(node.module)
+            except ImportError as exc:
+                bad.append(f"{name}:{node.lineno}: {node.module}: {exc}")
+                continue
+            for a in node.names:
+                if not hasattr(mod, a.name) and f"{node.module}.{a.name}" not in MODULES:
+                    bad.append(f"{name}:{node.lineno}: from {node.module} import {a.name}")
+    assert not bad, "\n".join(bad)

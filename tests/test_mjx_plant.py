@@ -70,7 +70,7 @@ def bang_bang(n, seed):
 
 def test_registered_lazily():
     code = ("import sys, jaxsf, jaxsf.loop.closed_loop; assert 'mujoco.mjx' not in sys.modules; "
-            "from jaxsf import plants; plants.get_plant('mjx_ideal'); assert 'mujoco.mjx' in sys.modules")
+            "from jaxsf.robot import plants; plants.get_plant('mjx_ideal'); assert 'mujoco.mjx' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
     assert plants.plant_init("double_integrator", None, jnp.zeros(12)) is None
     with pytest.raises(ValueError, match="internal state"):

@@ -408,7 +408,7 @@ def test_worker_cpus_partition_the_cores(ncpu, n, offset):
     """worker_cpus: with at most as many workers as cores, the groups are
     disjoint, cover every core and differ in size by at most one; with more
     workers each gets one core, round robin; bad indices are a ValueError."""
-    from sims.sweep import worker_cpus
+    from sims.workers import worker_cpus
 
     cpus = set(range(offset, offset + ncpu))
     groups = [worker_cpus(i, n, cpus) for i in range(n)]
