@@ -152,9 +152,9 @@ def latency_row(model, N, cfg, spline, frame, args):
                jax_iters=float(np.mean(ij)), jax_converged=int(np.sum(cj)), J=closed_loop_cost(recs),
                loop_steps=args.loop_steps, jax_all_steps_median_ms=percentiles([r.solve_s for r in recs])[0],
                loop_wall_s=t_loop)
-    for mode in fatrop_modes(args.fatrop):
-        # "compiled" is the primary comparison (fields fatrop_*); the virtual machine's are fatrop_vm_*.
-        pre = "fatrop" if mode == fatrop_modes(args.fatrop)[0] else f"fatrop_{mode}"
+    for i, mode in enumerate(fatrop_modes(args.fatrop)):
+        # The first mode is the primary comparison (fields fatrop_*), the other's are fatrop_<mode>_*.
+        pre = "fatrop" if i == 0 else f"fatrop_{mode}"
         t0 = time.perf_counter()
         ocp = ref.get_solver(model, N, shape, "fatrop", tol=cfg.mpc.tol, obj_scale=cfg.mpc.obj_scale,
                              jit=mode == "compiled")

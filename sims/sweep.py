@@ -163,8 +163,8 @@ def _one_sweep(args, cfg, sweep, out, figures):
 
     from jaxsf import runtime
     from jaxsf.report import claims, tables
-    from jaxsf.sweep import (RunKey, RunStore, all_keys, atomic_write_bytes, atomic_write_json, config_fingerprint,
-                             default_vmap, run_sweep, sweep_tasks)
+    from jaxsf.sweep import (RunKey, RunStore, all_keys, atomic_write_bytes, atomic_write_json, default_vmap,
+                             run_sweep, sweep_fingerprint, sweep_tasks)
     from sims import workers as pool
     from sims.figures import sweep_figures
 
@@ -176,14 +176,17 @@ def _one_sweep(args, cfg, sweep, out, figures):
     vmap = default_vmap()
     tasks = sweep_tasks(sweep, vmap, cfg.sim.n_steps)
     n_workers = min(len(tasks), args.workers or (1 if vmap else (os.cpu_count() or 1)))
-    store = RunStore(out, config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor))
+    store = RunStore(out, sweep_fingerprint(cfg, plant, sensor))
     keys = all_keys(sweep)
+
+    def count_done():
+        return sum(os.path.exists(store.path(k)) for k in keys)
+
     kw = dict(chunk_steps=args.chunk, plant=plant, sensor=sensor, program_cache=program_cache_dir())
     workers, t_w = [], time.perf_counter()
-    if n_workers > 1 and not all(os.path.exists(store.path(k)) for k in keys):
+    if n_workers > 1 and count_done() < len(keys):
         workers = pool.run_pool(tasks, cfg, out, n_workers, pin=args.pin, compile_cache=_cache_dir(),
-                                progress=not args.no_progress, n_runs=len(keys),
-                                count_done=lambda: sum(os.path.exists(store.path(k)) for k in keys), **kw)
+                                progress=not args.no_progress, n_runs=len(keys), count_done=count_done, **kw)
     t_w = time.perf_counter() - t_w
     res = run_sweep(sweep, cfg, out, vmap=vmap, progress=not args.no_progress, **kw)
     t_post = time.perf_counter()

@@ -10,7 +10,8 @@ Other calls (no ``-c``) run the compiler unchanged.
 The cache key is the SHA-256 of the compiler command, its flags and the
 source text; the cache folder is ``JAXSF_CC_CACHE`` (default
 ``~/.cache/jaxsf/cc``).  Entries are written atomically, so concurrent
-builds never read half an object.
+builds never read half an object.  With ``JAXSF_CC_CACHE_LOG`` set to a
+file, each compile appends a line "hit|miss <key> <source>" to it.
 """
 from __future__ import annotations
 

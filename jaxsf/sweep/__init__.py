@@ -10,10 +10,11 @@ from jaxsf.sweep.execute import (SweepResult, batched, build_runs, default_vmap,
 from jaxsf.sweep.plan import (Group, RunKey, all_keys, horizon_buckets, plan, sensor_name, sweep_tasks, task_cost,
                               task_name)
 from jaxsf.sweep.store import (TIMING_FIELDS, RunStore, atomic_write_bytes, atomic_write_json, config_fingerprint,
-                               peek_checkpoint, run_record, validate_record, without_timing)
+                               peek_checkpoint, run_record, sweep_fingerprint, validate_record,
+                               without_timing)
 
 __all__ = ["Group", "RunKey", "RunStore", "SweepResult", "TIMING_FIELDS", "all_keys", "atomic_write_bytes",
            "atomic_write_json", "batched", "build_runs", "config_fingerprint", "default_vmap", "horizon_buckets",
            "make_advance", "make_init", "on_host", "peek_checkpoint", "plan", "run_record", "run_sweep",
-           "sensor_name", "summarize_on_host", "sweep_tasks", "task_cost", "task_name", "validate_record",
+           "sensor_name", "summarize_on_host", "sweep_fingerprint", "sweep_tasks", "task_cost", "task_name", "validate_record",
            "without_timing"]

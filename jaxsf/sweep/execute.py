@@ -40,7 +40,7 @@ from jaxsf.surface.spline import make_bspline, surface_frame
 from jaxsf.sweep.plan import Group, all_keys, plan, sensor_name
 from jaxsf.sweep.programs import cached_program
 from jaxsf.sweep.store import (RunStore, config_fingerprint, peek_checkpoint, resume_checkpoint, run_record,
-                               save_checkpoint)
+                               save_checkpoint, sweep_fingerprint)
 
 
 def default_vmap() -> bool:
@@ -224,7 +224,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, *, vmap: 
     n_steps = cfg.sim.n_steps
     chunk = max(c for c in range(1, min(chunk_steps, n_steps) + 1) if n_steps % c == 0)
     t0 = time.perf_counter()
-    fp = config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor)
+    fp = sweep_fingerprint(cfg, plant, sensor)
     store = RunStore(out_dir, fp)
     keys = all_keys(sweep)
     done = {k: rec for k in keys if (rec := store.load(k)) is not None}

@@ -74,6 +74,12 @@ def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> st
     return hashlib.sha256((text + plant + extra).encode()).hexdigest()[:16]
 
 
+def sweep_fingerprint(cfg: ExperimentConfig, plant: str, sensor: str) -> str:
+    """The fingerprint of a sweep's run records: the configuration, the
+    plant and, for a sensor other than the exact one, its name."""
+    return config_fingerprint(cfg, plant, "" if sensor == "exact" else sensor)
+
+
 SUMMARY_FIELDS = ("J", "J_follow", "rms_e", "max_abs_u", "max_abs_qd", "max_abs_q", "status_counts", "fallbacks",
                   "mean_iterations", "max_iterations", "max_kkt", "peak_torque", "mpc_ms", "est_ms")
 
