@@ -58,6 +58,15 @@ _ARMIJO = 1e-4
 # bounds the barrier did not anticipate; see jaxsf.mpc.solver's docstring.
 _BLOCKED = 0.05
 _MU_RAISE = 10.0
+# Inertia correction (IPOPT's delta_w rule, Wachter & Biegler 2006, Alg. IC):
+# the first correction, its floor, its growth (the first time, later) and
+# its decrease from the last one; at most _DELTA_TRIES corrected solves.
+_DELTA_FIRST = 1e-8
+_DELTA_MIN = 1e-20
+_DELTA_GROW_FIRST = 100.0
+_DELTA_GROW = 8.0
+_DELTA_DECREASE = 1.0 / 3.0
+_DELTA_TRIES = 12
 
 
 class Problem(NamedTuple):
@@ -101,7 +110,7 @@ class IPState(NamedTuple):
     it: jnp.ndarray  # () iterations taken
     backtracks: jnp.ndarray  # () Armijo halvings so far
     done: jnp.ndarray  # () bool: converged or non-finite (or an infeasible start)
-    use_gn: jnp.ndarray  # () bool: take a Gauss-Newton step (the last Newton system was not PD)
+    delta: jnp.ndarray  # () the last inertia correction (0: the exact Hessian was positive definite)
 
 
 def derivatives(pb: Problem, X):
@@ -273,8 +282,9 @@ class Newton(NamedTuple):
     dX: jnp.ndarray  # (N, 12) state step (zero unless ok)
     r: jnp.ndarray  # (N, 6) the QP's input gradient (barrier gradient of phi_mu)
     q: jnp.ndarray  # (N, 12) the QP's state gradient
-    ok: jnp.ndarray  # () bool: the step is finite (the reduced Hessian was PD)
+    ok: jnp.ndarray  # () bool: the step is finite
     slacks: Slacks  # at the iterate
+    delta: jnp.ndarray  # () the inertia correction the step took (0: none)
 
 
 class Lengths(NamedTuple):
@@ -299,16 +309,37 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     r = gu + m * (-mu / sl.lo_u + mu / sl.hi_u)
     q = gx + m * (-mu / sl.lo_x + mu / sl.hi_x)
     R = jnp.where(act, 2.0 * c * data.task.lam + sig_u, 1.0)
-    Q = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", s.J, m * data.task.weights, s.J) + jax.vmap(jnp.diag)(sig_x)
+    Q_gn = 2.0 * c * jnp.einsum("nki,nk,nkj->nij", s.J, m * data.task.weights, s.J) + jax.vmap(jnp.diag)(sig_x)
     # Newton: add the residual curvature sum_i w_i e_i Hess(e_i).  The
     # Riccati pivots are the Schur complements of the reduced Hessian, so a
-    # non-positive pivot (non-finite step) means it is not positive
-    # definite: then the iteration takes no step and the next one uses the
-    # Gauss-Newton Hessian (always positive definite).
-    Q = Q + jnp.where(s.use_gn, 0.0, 2.0 * c) * s.S
-    dU, dX = qp_step(pb.cfg, pb.st.dt, Q, q, R, r, n_active=pb.n_act)
+    # non-positive pivot (non-finite step) means it is not positive definite
+    # (the surface bends the cost the wrong way): then the Hessian is
+    # regularised by delta on every active stage's states and inputs, with
+    # delta chosen as IPOPT chooses it, and where no such delta is found the
+    # Gauss-Newton Hessian (always positive definite) is used.
+    Q = Q_gn + 2.0 * c * s.S
+    eye = m[:, :, None] * jnp.eye(Q.shape[-1])
+
+    def solve_with(delta, QQ):
+        QQ, RR = (QQ, R) if delta is None else (QQ + delta * eye, R + delta * m)
+        dU, dX = qp_step(pb.cfg, pb.st.dt, QQ, q, RR, r, n_active=pb.n_act)
+        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+
+    dU, dX, ok = solve_with(None, Q)
+    grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
+    first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
+
+    def corrected(c_):
+        k, delta, _, _, _ = c_
+        delta = jnp.where(k == 0, first, grow * delta)
+        return (k + 1, delta) + solve_with(delta, Q)
+
+    _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), corrected,
+                                              (jnp.asarray(0), jnp.asarray(0.0), dU, dX, ok))
+    delta = jnp.where(ok, delta, 0.0)
+    dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: solve_with(None, Q_gn)[:2])
     ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
-    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl)
+    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta)
 
 
 def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:

@@ -189,7 +189,7 @@ def _start(pb: Problem, warm: Solution):
     kkt0, stat0, comp0 = barrier.kkt(st.dt, data, pb.c, sol0, E0, J0, 0.0, pb.bnds)
     finite0 = jnp.all(jnp.isfinite(E0)) & jnp.all(jnp.isfinite(J0)) & jnp.isfinite(kkt0)
     state0 = IPState(sol0, E0, J0, S0, kkt0, stat0, comp0, jnp.asarray(0), jnp.asarray(0),
-                     (kkt0 <= cfg.tol) | ~feasible | ~finite0, jnp.asarray(False))
+                     (kkt0 <= cfg.tol) | ~feasible | ~finite0, jnp.asarray(0.0))
     return state0, feasible
 
 
@@ -213,7 +213,7 @@ def _iteration(pb: Problem, s: IPState) -> IPState:
         finite = (jnp.all(jnp.isfinite(new.U)) & jnp.all(jnp.isfinite(E)) & jnp.all(jnp.isfinite(J))
                   & jnp.isfinite(kkt))
     return IPState(new, E, J, S, kkt, parts.stat, comp, s.it + 1, s.backtracks + nbt,
-                   (kkt <= pb.cfg.tol) | ~finite, ~nt.ok & ~s.use_gn)
+                   (kkt <= pb.cfg.tol) | ~finite, nt.delta)
 
 
 def _finish(pb: Problem, s: IPState, feasible):
