@@ -49,6 +49,7 @@ from jaxsf.sensing import laser as sensor  # noqa: E402
 from jaxsf.surface import spline as surfaces  # noqa: E402
 from sims.closed_loop_states import SteppedLoop  # noqa: E402
 from sims.fig3 import path_scans, run_estimator  # noqa: E402
+from tests.stalled import stalled_ocps  # noqa: E402
 
 N = 20
 N_LOOP = 200  # closed-loop steps (covers the saturated phase, steps ~0..190 on surface 0)
@@ -445,15 +446,23 @@ def test_safe_input_limits(q, qd, u0, fb, status):
 @pytest.mark.parametrize("width", [3, CFG.mpc.max_ls])
 def test_ls_batch_changes_nothing_but_speed(small, width):
     """MPCConfig.ls_batch only evaluates the Armijo trials side by side: the
-    batch of loop states, random and pushed starts (which backtrack: checked)
-    solves to the same bits, iteration and backtrack counts included."""
+    batch of loop states, random and pushed starts, and the rough-surface
+    OCPs of tests/stalled.py (which backtrack: checked), solve to the same
+    bits, iteration and backtrack counts included."""
     cfg = dataclasses.replace(CFG.mpc, ls_batch=width)
     for kind in KINDS:
         inst, s = small[kind]
         sol, status, stats = batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"])
-        assert int(np.sum(s["stats"].backtracks)) > 0
         for a, b in zip(jax.tree.leaves((sol, status, stats)), jax.tree.leaves((s["sol"], s["status"], s["stats"]))):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    backtracks = 0
+    for _, kind, horizon, (data, warm) in [c for c in stalled_ocps() if c[0] == "ground_truth_N30_s8_k558"]:
+        st = _st(kind, horizon)
+        one = [jax.jit(lambda d, w, c=c: solver.solve(st, c, d, w))(data, warm) for c in (CFG.mpc, cfg)]
+        backtracks += int(one[0][2].backtracks)
+        for a, b in zip(jax.tree.leaves(one[0]), jax.tree.leaves(one[1])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert backtracks > 0
 
 
 @pytest.mark.parametrize("kind", KINDS)

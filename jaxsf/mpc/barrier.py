@@ -52,7 +52,15 @@ _KAPPA_EPS = 10.0
 _KAPPA_MU = 0.2
 _THETA_MU = 1.5
 _S_MAX = 100.0
+# Multipliers are kept within [mu / (kappa_lo s), kappa_sigma mu / s].
+# IPOPT uses 1e10 for both.  From below that lets a multiplier vanish while
+# its slack collapses (an input pressed against a weakly active bound): the
+# primal-dual Hessian z / s then badly underestimates the barrier's
+# curvature mu / s^2, the Newton step moves the slack by a factor ~1e9 and
+# Armijo rejects it at every length.  From above the multipliers of bounds
+# that become active must be free to grow, so that side stays IPOPT's.
 _KAPPA_SIGMA = 1e10
+_KAPPA_LO = 1e4
 _ARMIJO = 1e-4
 # Blocked steps (primal step length below _BLOCKED): the iterate runs into
 # bounds the barrier did not anticipate; see jaxsf.mpc.solver's docstring.
@@ -320,10 +328,19 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     Q = Q_gn + 2.0 * c * s.S
     eye = m[:, :, None] * jnp.eye(Q.shape[-1])
 
+    width = pb.bnds[3] - pb.bnds[2]
+
     def solve_with(delta, QQ):
         QQ, RR = (QQ, R) if delta is None else (QQ + delta * eye, R + delta * m)
         dU, dX = qp_step(pb.cfg, pb.st.dt, QQ, q, RR, r, n_active=pb.n_act)
-        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+        ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+        # Where the Hessian is indefinite nearby (the last step was
+        # corrected, or this one is) it can be positive definite yet nearly
+        # singular: a step longer than the input box then follows that
+        # near-null direction, not the optimum, so delta grows until the
+        # step fits the box.
+        fits = jnp.all(jnp.abs(dU) <= width)
+        return dU, dX, ok & (fits | ((s.delta == 0.0) if delta is None else False))
 
     dU, dX, ok = solve_with(None, Q)
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
@@ -391,7 +408,8 @@ def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):
     multiplier takes its own fraction-to-boundary step, so those of the
     bounds that blocked the primal step reach their Newton values at once
     instead of creeping with a_d.  Multipliers are kept within
-    [mu / (kappa_sigma s), kappa_sigma mu / s] (IPOPT)."""
+    [mu / (kappa_lo s), kappa_sigma mu / s] (IPOPT's safeguard, tighter
+    from below; see _KAPPA_LO)."""
     act, mu, tau = pb.act, sol.mu, ln.tau
     U = sol.U + alpha * nt.dU
     X = sol.X + alpha * nt.dX
@@ -400,7 +418,7 @@ def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):
 
     def zsafe(z, dz, s):
         z = z + jnp.where(blocked, _ftb_each(z, dz, tau), ln.a_d) * dz
-        return jnp.where(act, jnp.clip(z, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s), 0.0)
+        return jnp.where(act, jnp.clip(z, mu / (_KAPPA_LO * s), _KAPPA_SIGMA * mu / s), 0.0)
 
     dz = ln.dz
     new = sol._replace(U=U, X=X, zl_u=zsafe(sol.zl_u, dz[0], sl.lo_u), zu_u=zsafe(sol.zu_u, dz[1], sl.hi_u),

@@ -10,8 +10,11 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
 * each iteration solves the barrier QP subproblem
       min  1/2 d^T (H + Sigma) d + grad phi_mu^T d   s.t. linearised dynamics,
   with H the Hessian 2 c (J^T W J + sum_i w_i e_i Hess e_i) of the
-  least-squares cost (c = obj_scale * dt), or its Gauss-Newton part
-  2 c J^T W J where the full one is not positive definite, and
+  least-squares cost (c = obj_scale * dt), where the reduced Hessian is
+  not positive definite regularised by delta I as IPOPT's inertia
+  correction chooses delta (and grown further while the step is longer
+  than the input box, near-singular steps being as useless as indefinite
+  ones), with the Gauss-Newton part 2 c J^T W J as the last resort, and
   Sigma = z_L/s_L + z_U/s_U the primal-dual barrier Hessian, by a Riccati
   recursion over the stages (:mod:`jaxsf.mpc.riccati`: O(N) with 12 states
   and 6 inputs per stage, instead of O(N^3) dense; on a GPU as one fused

@@ -1,0 +1,50 @@
+"""OCPs of the rough-surface sweep where the interior-point SQP used to stop
+at its iteration limit, solved again and compared with IPOPT.
+
+tests/data/stalled_ocps.npz holds six OCPs (state, surface or estimate,
+warm start) recorded from the closed loop of ``python -m sims.sweep
+--amplitude 0.10`` at the steps whose solves took all ``max_iter`` = 60
+iterations: ground truth at N = 20 (surface 1) and N = 30 (surface 8, three
+steps), the quadratic model at N = 50 (surface 8) and the RBFN at N = 30
+(surface 6).  At these states the exact Hessian is indefinite near the
+optimum and one input sits against its bound with a vanishing multiplier,
+the two cases the solver's inertia correction and multiplier safeguard are
+for.  Each is solved from its recorded warm start as the loop solves it,
+and must converge (scaled KKT error below tol, within max_iter) to IPOPT's
+objective (tol 1e-10, the same warm start) within 1e-6 relative.
+"""
+import numpy as np
+import pytest
+
+from tests.refsolvers import require_casadi
+
+ca = require_casadi("ipopt")
+
+import jax  # noqa: E402
+
+from jaxsf.config import ExperimentConfig, SurfaceConfig  # noqa: E402
+from jaxsf.mpc import ocp, solver  # noqa: E402
+from jaxsf.reference import casadi_ocp as ref  # noqa: E402
+from tests.stalled import stalled_ocps  # noqa: E402
+
+CFG = ExperimentConfig(surface=SurfaceConfig(amplitude=0.10))
+TOL_OBJ = 1e-6  # relative, against IPOPT at tol 1e-10 (as tests/test_solver.py)
+
+
+@pytest.mark.parametrize("kind,horizon,case", [pytest.param(k, n, c, id=tag) for tag, k, n, c in stalled_ocps()])
+def test_stalled_ocp_converges_to_ipopt(kind, horizon, case):
+    data, warm = case
+    st = ocp.OCPStatic(kind, horizon, CFG.mpc.dt, CFG.robot, CFG.tool)
+    sol, status, stats = jax.jit(lambda d, w: solver.solve(st, CFG.mpc, d, w))(data, warm)
+    it = int(stats.iterations)
+    assert solver.SolveStatus(int(status)) == solver.SolveStatus.CONVERGED, \
+        f"status {solver.SolveStatus(int(status)).label} after {it} iterations, kkt {float(stats.kkt):.3e}"
+    assert float(stats.kkt) <= CFG.mpc.tol and it < CFG.mpc.max_iter
+
+    x0 = np.asarray(data.x0)
+    o = ref.get_solver(kind, horizon, ref.shape_of(kind, data.surf), "ipopt", obj_scale=CFG.mpc.obj_scale)
+    r = o.solve(x0, data.surf, data.frame, data.task,
+                warm=(np.vstack([x0, np.asarray(warm.X)]), np.asarray(warm.U)))
+    assert r["success"]
+    obj, obj_ref = float(stats.objective), float(r["obj"])
+    assert abs(obj - obj_ref) <= TOL_OBJ * abs(obj_ref), (obj, obj_ref)
