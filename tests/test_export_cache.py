@@ -158,3 +158,22 @@ def test_unexportable_function_runs_as_jit_and_says_why(tmp_path):
     assert p.path is None and not p.hit and "not exportable" in p.problem
     np.testing.assert_array_equal(np.asarray(p.call(x)), np.sin(np.asarray(x)) + 1.0)
     assert os.listdir(tmp_path) == []
+
+
+def test_a_program_is_loaded_once_per_process(tmp_path):
+    """A second sweep with the same program (another configuration of the
+    same shapes) gets the same jitted function, compiled once; a file that
+    changed since is read again."""
+    calls = []
+    fn = _fn(calls)
+    a = ec.cached_program(fn, _args(), "f", "s", str(tmp_path))
+    b = ec.cached_program(fn, _args(), "f", "s", str(tmp_path))
+    assert b.hit and b.call is a.call and b.problem is None and len(calls) == 1
+    a.call(*_args())
+    b.call(*_args())
+    assert b.call.jitted._cache_size() == 1
+    with open(a.path, "ab") as f:
+        f.write(b"")
+    os.utime(a.path, ns=(1, 1))
+    c = ec.cached_program(fn, _args(), "f", "s", str(tmp_path))
+    assert c.hit and c.call is not a.call

@@ -355,12 +355,17 @@ def _programs(groups: Tuple[Group, ...], runs, chunk: int, vmap: bool, program_c
         problems.extend([p.problem] if p.problem else [])
         return p
 
-    inits = [program(make_init((g,), True), ((r,),), "init", g, program_cache).call if vmap
-             else make_init((g,), False) for g, r in zip(groups, runs)]
+    # The programs read only a group's static, so they are made for the
+    # static alone: every sweep with the same static (another seed set, or a
+    # configuration that differs only in data, jaxsf.sweep.plan.program_config)
+    # reuses the same lru-cached jitted functions, traced and compiled once.
+    shape = [Group(g.static, ()) for g in groups]
+    inits = [program(make_init((p,), True), ((r,),), "init", g, program_cache).call if vmap
+             else make_init((p,), False) for p, g, r in zip(shape, groups, runs)]
     states = tuple(f((r,))[0] for f, r in zip(inits, runs))
-    advs = [program(make_advance((g,), chunk, vmap), ((r,), (s,)), "advance", g,
+    advs = [program(make_advance((p,), chunk, vmap), ((r,), (s,)), "advance", g,
                     None if g.static.timed else program_cache)
-            for g, r, s in zip(groups, runs, states)]
+            for p, g, r, s in zip(shape, groups, runs, states)]
     logs_shape = tuple(p.out_shapes[1][0] for p in advs)
     calls = [p.call for p in advs]
 

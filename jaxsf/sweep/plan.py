@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Dict, List, NamedTuple, Sequence, Tuple
 
-from jaxsf.config import ExperimentConfig, SweepConfig
+from jaxsf.config import ExperimentConfig, SurfaceConfig, SweepConfig
 from jaxsf.loop import closed_loop as sim
 from jaxsf.surface import models as models_mod
 from jaxsf.surface.spline import make_bspline
@@ -97,16 +97,35 @@ def sensor_name(sensor: str, sweep: SweepConfig, cfg: ExperimentConfig) -> str:
     return mjx_sensor.register_scene(mjx_sensor.ray_scene([make_bspline(s, cfg.surface) for s in sweep.seeds]))
 
 
+def program_config(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with the fields no traced program reads set to their defaults:
+    the configuration a :class:`jaxsf.loop.closed_loop.LoopStatic` holds.
+
+    The surface enters a closed loop only as data (RunParams.spline: the
+    coefficients, whose shape (nx, ny) is the program's, and h, x0, y0;
+    RunParams.frame), and the run length only as the advance program's step
+    count, so two sweeps that differ in the surface recipe (amplitude,
+    spacing) or the duration share their programs wherever the coefficient
+    shapes agree: in this process (the lru-cached programs of
+    :mod:`jaxsf.sweep.execute`) and on disk (:mod:`jaxsf.sweep.programs`,
+    keyed by the static).  Results do not change: records are fingerprinted
+    with the full configuration (:func:`jaxsf.sweep.store.sweep_fingerprint`)."""
+    # One step from t = 0: valid for every dt.
+    sim = dataclasses.replace(cfg.sim, duration=cfg.sim.dt, follow_start=0.0)
+    return cfg.replace(surface=SurfaceConfig(), sim=sim)
+
+
 def plan(sweep: SweepConfig, cfg: ExperimentConfig, vmap: bool, plant: str = "double_integrator",
          exclude: Sequence[RunKey] = (), sensor: str = "exact", timed: bool = False) -> List[Group]:
     """The programs of the sweep's runs not in ``exclude``: one per horizon
     bucket (:func:`horizon_buckets`), each padded to the largest horizon
     among its runs, all models together (kind "mixed") when there are
-    several.  ``sensor``: "exact" or a name from :func:`sensor_name`.
+    several; the statics hold :func:`program_config` of ``cfg``.  ``sensor``: "exact" or a name from :func:`sensor_name`.
     ``timed``: the loops read the wall clock around the estimator and the
     MPC (LoopStatic.timed)."""
     skip = set(exclude)
     keys = [k for k in all_keys(sweep) if k not in skip]
+    cfg = program_config(cfg)
     if len(sweep.models) > 1:
         kind, kcfg = models_mod.MIXED, cfg
     else:

@@ -189,10 +189,13 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
         return _plain(fn, args, problem)
     os.makedirs(cache_dir, exist_ok=True)
     path = os.path.join(cache_dir, f"{name}-{program_key(name, static_key, args)[:40]}.jaxexport")
+    kept = _LOADED.get(path)
+    if kept is not None and kept[0] == _stamp(path):
+        return kept[1]
     if os.path.exists(path):
         try:
             exp, in_tree, out_tree = _read(path)
-            return Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), True, path, None)
+            return _keep(path, Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), True, path, None))
         except Exception as exc:  # noqa: BLE001  (a stale or truncated file: export again)
             problem = f"{path}: unreadable exported program ({type(exc).__name__}: {str(exc)[:200]}); re-exported"
     try:
@@ -202,7 +205,28 @@ def cached_program(fn: Callable, args: tuple, name: str, static_key: str, cache_
     _write(path, exp, in_tree, out_tree)
     # Run what a later process will load (no weak types), not the in-memory export.
     exp = jax.export.deserialize(exp.serialize())
-    return Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), False, path, problem)
+    return _keep(path, Program(_wrap(exp, in_tree, out_tree), _out_shapes(exp, out_tree), False, path, problem))
+
+
+# Programs this process has loaded or exported, by file and the file's
+# (mtime, size): a second sweep with the same program (another configuration
+# of the same shapes) calls the same jitted function, compiled once, instead
+# of deserialising, lowering and loading it from the compilation cache
+# again; a file changed since is read again.
+_LOADED: dict = {}
+
+
+def _stamp(path: str):
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_mtime_ns, st.st_size
+
+
+def _keep(path: str, program: Program) -> Program:
+    _LOADED[path] = (_stamp(path), program._replace(hit=True, problem=None))
+    return program
 
 
 def _plain(fn, args, problem) -> Program:
