@@ -250,7 +250,7 @@ def run_sweep(sweep: SweepConfig, cfg: ExperimentConfig, out_dir: str, *, vmap: 
         return SweepResult([done[k] for k in keys if k in done], 0, time.perf_counter() - t0, compile_s,
                            store.problems, 0.0, chunk_s, start.steps_done, n_todo)
     t_rec = time.perf_counter()
-    done.update(_write_records(store, groups, end.logs, cfg.sim.follow_step, fp, save_traces))
+    done.update(_write_records(store, groups, end, cfg.sim.follow_step, fp, save_traces))
     if os.path.exists(ck_path):
         os.unlink(ck_path)
     return SweepResult([done[k] for k in keys], sum(len(g.keys) for g in groups), time.perf_counter() - t0,
@@ -309,8 +309,19 @@ def _advance_chunks(advance, runs, p: _Progress, n_todo: int, chunk: int, n_step
     return p, compile_s, tuple(chunk_s)
 
 
-def _write_records(store: RunStore, groups, logs, follow_step: int, fp: str, save_traces: bool) -> Dict:
-    """Summarise and store every run; returns {key: record}.
+def run_extras(log, ik_residual) -> Dict:
+    """Record fields beside the summary, from one run's host log (steps on
+    axis 0) and its start pose's IK residual: ``blind_steps``, the steps
+    whose scan had no laser point (the surface out of the laser's range),
+    and ``ik_residual``, the max-norm pose residual of the start pose [m,
+    rad] (docs/scenario.md, "Closed loop": far above round-off, the run did
+    not start on the surface)."""
+    return {"blind_steps": int(np.sum(np.asarray(log.n_valid) == 0)), "ik_residual": float(ik_residual)}
+
+
+def _write_records(store: RunStore, groups, end: _Progress, follow_step: int, fp: str, save_traces: bool) -> Dict:
+    """Summarise and store every run of ``end`` (final states, whole logs);
+    returns {key: record}.
 
     Threads: each file is written and fsync'ed on its own, which waits on
     the disk, not the GIL.  A run's trace is written before its record: a
@@ -323,11 +334,13 @@ def _write_records(store: RunStore, groups, logs, follow_step: int, fp: str, sav
     out = {}
     with ThreadPoolExecutor(max_workers=8) as pool:
         writes = []
-        for g, glog in zip(groups, logs):
+        for g, glog, gstate in zip(groups, end.logs, end.states):
             summaries = summarize_on_host(glog, follow_step)
+            ik = np.asarray(gstate.ik_residual)
             for i, k in enumerate(g.keys):
-                out[k] = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp)
-                log_i = jax.tree.map(lambda a: a[i], glog) if save_traces else None
+                log_i = jax.tree.map(lambda a: a[i], glog)
+                out[k] = run_record(k, jax.tree.map(lambda a: a[i], summaries), fp, run_extras(log_i, ik[i]))
+                log_i = log_i if save_traces else None
                 writes.append(pool.submit(write, k, out[k], log_i))
         for w in writes:
             w.result()  # a failed write raises here, after the others finished
