@@ -47,7 +47,6 @@ def parse(argv):
                         "surface's replicas by their median (default 0)")
     p.add_argument("--amplitude", type=float, default=None, help="surface coefficient half-range [m] (0.05)")
     p.add_argument("--roughness", action="store_true", help="study amplitudes 0.025, 0.05, 0.10 m")
-    p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
     p.add_argument("--plant", default="double-integrator", choices=("double-integrator", "mjx-ideal", "mjx-dynamic"),
                    help="plant (default: the paper's double integrator)")
     p.add_argument("--sensor", default="exact", choices=("exact", "mjx-ray"),
@@ -56,29 +55,42 @@ def parse(argv):
     p.add_argument("--bench", default=None, help="bench_mpc.json of sims.bench_mpc: FATROP's times beside the "
                                                  "sweep's own in Fig. 6")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
-    add_solver_options(p)
     add_set_option(p)
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes, each compiling and running its share of the (model, horizon) "
-                        "programs on one core (default: one per core on a CPU, 1 on a GPU)")
-    p.add_argument("--no-pin", dest="pin", action="store_false",
-                   help="do not pin worker processes to their own cores (default: pinned, sims.workers)")
+    add_run_options(p)
     p.add_argument("--figure-workers", type=int, default=None,
                    help="processes drawing the figures, started before the sweep computes (0: drawn in this "
                         "process; default: 4 on a GPU or a CPU of >= 8 cores, else 0)")
-    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.workers is not None and args.workers < 1:
-        p.error(f"--workers must be >= 1, got {args.workers}")
+    check_run_options(p, args)
     if args.figure_workers is not None and args.figure_workers < 0:
         p.error(f"--figure-workers must be >= 0, got {args.figure_workers}")
-    if args.chunk < 1:
-        p.error(f"--chunk must be >= 1 control steps, got {args.chunk}")
     if not 0 <= args.replicas <= 1000:
         p.error(f"--replicas must be in [0, 1000], got {args.replicas}")
     if args.bench is not None and not os.path.isfile(args.bench):
         p.error(f"--bench {args.bench}: no such file")
     return args
+
+
+def add_run_options(p) -> None:
+    """The options of how a sweep executes, not what it computes: the
+    solver's speed settings, --chunk, --workers, --no-pin, --no-progress
+    (read by :func:`run_and_record`; checked by :func:`check_run_options`)."""
+    p.add_argument("--chunk", type=int, default=50, help="control steps per jitted call / checkpoint")
+    add_solver_options(p)
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes, each compiling and running its share of the (model, horizon) "
+                        "programs on one core (default: one per core on a CPU, 1 on a GPU)")
+    p.add_argument("--no-pin", dest="pin", action="store_false",
+                   help="do not pin worker processes to their own cores (default: pinned, sims.workers)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def check_run_options(p, args) -> None:
+    """Refuse bad :func:`add_run_options` values (argparse's exit 2, naming the option)."""
+    if args.workers is not None and args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
+    if args.chunk < 1:
+        p.error(f"--chunk must be >= 1 control steps, got {args.chunk}")
 
 
 def configs(args, amplitude=None):
@@ -159,14 +171,58 @@ def one_sweep(args, cfg, sweep, out):
 
 
 def _one_sweep(args, cfg, sweep, out, figures):
+    from jaxsf.report import claims
+    from jaxsf.sweep import RunKey, RunStore, atomic_write_json, sweep_fingerprint
+    from sims.figures import sweep_figures
+
+    records, _ = run_and_record(args, cfg, sweep, out)
+    t_post = time.perf_counter()
+    timing = claims.timing_from_records(records, _machine())
+    fatrop = load_fatrop(args.bench)
+    if timing and fatrop:
+        timing["fatrop"] = fatrop
+    rows = claims.judge(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
+    spread = claims.replica_spread(records)
+    atomic_write_json(os.path.join(out, "claims.json"), {"claims": rows, "replica_spread": spread,
+                                                         "timing": timing, "follow_start_s": cfg.sim.follow_start})
+    first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
+    key = first
+    if args.trace:
+        m, n, s = args.trace.rsplit("_", 2)
+        key = RunKey(int(s.lstrip("s")), m, int(n.lstrip("N")))
+    store = RunStore(out, sweep_fingerprint(cfg, _plant_name(args.plant), _plant_name(args.sensor)))
+    log = store.load_trace(key)
+    n_proc = figures.render(sweep_figures(out, records, timing, cfg, key, log))
+    print(f"post-processing {time.perf_counter() - t_post:.1f} s (figures in "
+          + (f"{n_proc} process{'es' if n_proc > 1 else ''})" if n_proc else "this process)"))
+    if spread:
+        print()
+        print("replica spread (per surface: max over replicas of |J_r / median_r J - 1|):")
+        print(claims.spread_table(spread))
+    print()
+    print(claims.table(rows))
+    return records, rows
+
+
+def run_and_record(args, cfg, sweep, out):
+    """Run (or resume) one sweep into ``out`` and write its records,
+    ``out/results.csv`` and ``out/results.json``; returns (records, meta)
+    with meta the results.json header (computed runs, wall times, machine,
+    memory).
+
+    Execution follows the backend (the module docstring): on a CPU the
+    worker processes of :mod:`sims.workers` where the sweep has several
+    programs, then :func:`jaxsf.sweep.run_sweep` in this process, which
+    loads what the workers finished (and on a GPU computes everything,
+    vmapped).  ``args``: the options of :func:`add_run_options` and
+    ``plant``, ``sensor``."""
     import jax
 
     from jaxsf import runtime
-    from jaxsf.report import claims, tables
-    from jaxsf.sweep import (RunKey, RunStore, all_keys, atomic_write_bytes, atomic_write_json, default_vmap,
-                             run_sweep, sweep_fingerprint, sweep_tasks)
+    from jaxsf.report import tables
+    from jaxsf.sweep import (RunStore, all_keys, atomic_write_bytes, atomic_write_json, default_vmap, run_sweep,
+                             sweep_fingerprint, sweep_tasks)
     from sims import workers as pool
-    from sims.figures import sweep_figures
 
     os.makedirs(out, exist_ok=True)
     plant, sensor = _plant_name(args.plant), _plant_name(args.sensor)
@@ -185,11 +241,10 @@ def _one_sweep(args, cfg, sweep, out, figures):
     kw = dict(chunk_steps=args.chunk, plant=plant, sensor=sensor, program_cache=program_cache_dir())
     workers, t_w = [], time.perf_counter()
     if n_workers > 1 and count_done() < len(keys):
-        workers = pool.run_pool(tasks, cfg, out, n_workers, pin=args.pin, compile_cache=_cache_dir(),
+        workers = pool.run_pool(tasks, cfg, out, n_workers, pin=args.pin, compile_cache=compile_cache_dir(),
                                 progress=not args.no_progress, n_runs=len(keys), count_done=count_done, **kw)
     t_w = time.perf_counter() - t_w
     res = run_sweep(sweep, cfg, out, vmap=vmap, progress=not args.no_progress, **kw)
-    t_post = time.perf_counter()
     for p in res.problems + [p for w in workers for p in w["problems"]]:
         print("note:", p)
     records = res.records
@@ -222,30 +277,7 @@ def _one_sweep(args, cfg, sweep, out, figures):
           + ("" if peak is None else f"; peak device memory {peak / 2**20:.0f} MiB"))
     atomic_write_bytes(os.path.join(out, "results.csv"), tables.results_csv(records).encode())
     atomic_write_json(os.path.join(out, "results.json"), {"meta": meta, "runs": records})
-    timing = claims.timing_from_records(records, _machine())
-    fatrop = load_fatrop(args.bench)
-    if timing and fatrop:
-        timing["fatrop"] = fatrop
-    rows = claims.judge(records, timing, (cfg.robot.u_max, cfg.robot.qd_max))
-    spread = claims.replica_spread(records)
-    atomic_write_json(os.path.join(out, "claims.json"), {"claims": rows, "replica_spread": spread,
-                                                         "timing": timing, "follow_start_s": cfg.sim.follow_start})
-    first = RunKey(sweep.seeds[0], sweep.models[-1], max(sweep.horizons))
-    key = first
-    if args.trace:
-        m, n, s = args.trace.rsplit("_", 2)
-        key = RunKey(int(s.lstrip("s")), m, int(n.lstrip("N")))
-    log = store.load_trace(key)
-    n_proc = figures.render(sweep_figures(out, records, timing, cfg, key, log))
-    print(f"post-processing {time.perf_counter() - t_post:.1f} s (figures in "
-          + (f"{n_proc} process{'es' if n_proc > 1 else ''})" if n_proc else "this process)"))
-    if spread:
-        print()
-        print("replica spread (per surface: max over replicas of |J_r / median_r J - 1|):")
-        print(claims.spread_table(spread))
-    print()
-    print(claims.table(rows))
-    return records, rows
+    return records, meta
 
 
 def roughness_table(per_amp):
@@ -267,7 +299,8 @@ def roughness_table(per_amp):
     return "\n".join(lines)
 
 
-def _cache_dir() -> str:
+def compile_cache_dir() -> str:
+    """The persistent compilation cache's folder: JAXSF_JAX_CACHE_DIR, default ~/.cache/jaxsf/jax ("" disables it)."""
     return os.environ.get("JAXSF_JAX_CACHE_DIR", os.path.expanduser("~/.cache/jaxsf/jax"))
 
 
@@ -275,20 +308,24 @@ def program_cache_dir():
     """Folder of the exported (traced) programs (:mod:`jaxsf.sweep.programs`):
     ``exported/`` in the compilation cache's folder; None when that cache is
     disabled (JAXSF_JAX_CACHE_DIR empty)."""
-    d = _cache_dir()
+    d = compile_cache_dir()
     return os.path.join(d, "exported") if d else None
+
+
+def setup_runtime() -> None:
+    """The process settings of a sweep command (:func:`jaxsf.runtime.setup`):
+    one XLA CPU device per core, so a one-process CPU sweep shards its runs
+    over every core (a worker's environment already names one device); the
+    persistent compilation cache (:func:`compile_cache_dir`), beside which
+    the traced programs are kept (:func:`program_cache_dir`)."""
+    from jaxsf import runtime
+
+    runtime.setup(cpu_devices=os.cpu_count() or 1, compile_cache=compile_cache_dir())
 
 
 def main(argv=None):
     args = parse(sys.argv[1:] if argv is None else argv)
-    from jaxsf import runtime
-
-    # One XLA CPU device per core, so a one-process CPU sweep shards its runs
-    # over every core (a worker's environment already names one device);
-    # the persistent compilation cache (JAXSF_JAX_CACHE_DIR, default
-    # ~/.cache/jaxsf/jax; empty disables), beside which the traced programs
-    # are kept (program_cache_dir).
-    runtime.setup(cpu_devices=os.cpu_count() or 1, compile_cache=_cache_dir())
+    setup_runtime()
     try:
         if args.roughness:
             per_amp = []

@@ -16,7 +16,8 @@ MODEL_LABELS = {"quadratic": "quadratic", "rbfn": "RBFN", "ground_truth": "groun
 MODEL_COLORS = {"quadratic": "tab:orange", "rbfn": "tab:blue", "ground_truth": "tab:green"}
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,7 +36,7 @@ def fig5(records: Sequence[Dict], path: str, follow_start: float = 2.0) -> None:
     """Fig. 5: J (left) and J_follow (right) against the horizon for each
     model: median over surfaces with IQR and min-max bands (each surface's
     replicas pooled by their median)."""
-    plt = _plt()
+    plt = pyplot()
     models = [m for m in ("quadratic", "rbfn", "ground_truth") if any(r["model"] == m for r in records)]
     horizons = sorted({r["horizon"] for r in records})
     seeds = sorted({r["seed"] for r in records})
@@ -68,7 +69,7 @@ def fig6(timing: Optional[Dict], path: str) -> None:
     ``timing``: :func:`jaxsf.report.claims.timing_from_records`, optionally with a
     "fatrop" table {model: {N: {"median_ms"}}} drawn beside it; None: the
     axes say that the sweep was not timed (a vmapped, batched sweep)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     if not (timing and timing.get("mpc")):
         ax.text(0.5, 0.3, "no single-instance timing: the sweep ran its runs batched\n"
@@ -116,7 +117,7 @@ def fig4(height, path_xy: np.ndarray, path: str, title: str = "") -> None:
     121 x 201 grid and the path), not once per point, because on an
     accelerator every call is a dispatch and a device-to-host copy.
     """
-    plt = _plt()
+    plt = pyplot()
     xs = np.linspace(0.2, 1.4, 121)
     ys = np.linspace(-1.1, 1.1, 201)
     X, Y = np.meshgrid(xs, ys)
@@ -149,7 +150,7 @@ def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: fl
     """Per-run traces: task errors, inputs and joint velocities against their
     limits, solver iterations; a dotted line at ``follow_start`` [s] marks
     where J_follow begins."""
-    plt = _plt()
+    plt = pyplot()
     t = dt * (1 + np.arange(np.asarray(log.e).shape[0]))
     fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
     names = ["e1 distance [m]", "e2 normal [-]", "e3 r_y,x [-]", "e4 x - 0.7 [m]", "e5 speed - 0.25 [m/s]"]
@@ -182,7 +183,7 @@ def trace_figure(log, path: str, title: str = "", u_max: float = 1.0, qd_max: fl
 def fig_plants(rows: Sequence[Dict], torque_limits: Sequence[float], path: str) -> None:
     """Two panels: median J per horizon for the ideal and dynamic plants (per
     model), and the largest peak torque per joint as a fraction of its limit."""
-    plt = _plt()
+    plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     lim = np.asarray(torque_limits, float)
     for m in MODEL_LABELS:
