@@ -106,6 +106,9 @@ def test_run_failures_and_infeasibility():
     assert st.run_failures(_rec(J=float("nan")), robot) == ["nonfinite"]
     why = st.infeasibility([_rec(), _rec(blind_steps=1)], robot)
     assert why == "the laser lost the surface in 1 of 2 runs"
+    # At most MAX_FAILED_FRACTION of the runs failing is counted, not a verdict.
+    assert st.infeasibility([_rec(blind_steps=1)] + [_rec()] * 9, robot) is None
+    assert st.infeasibility([_rec(blind_steps=1)] * 2 + [_rec()] * 9, robot) is not None
     assert st.infeasibility([_rec(fallbacks=2)], robot) is None  # counted per row, not a verdict
 
 

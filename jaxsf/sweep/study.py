@@ -270,16 +270,31 @@ def run_failures(rec: Dict, robot: RobotConfig) -> List[str]:
     return out
 
 
+# A configuration cannot follow when more than this fraction of its runs
+# failed in one way; below it the failed runs are counted per row (a few
+# runs on rough surfaces that lose the laser for a step are a property of
+# those surfaces, not of the configuration).
+MAX_FAILED_FRACTION = 0.1
+_WHY = {"laser_lost": "the laser lost the surface", "limits": "a limit was exceeded",
+        "nonfinite": "the cost became non-finite"}
+
+
+def failure_verdict(counts: Dict[str, int], n_runs: int) -> Optional[str]:
+    """Why the robot cannot follow, from the per-failure run counts of a
+    finished sweep of ``n_runs`` runs, or None: more than
+    :data:`MAX_FAILED_FRACTION` of the runs lost the laser's sight of the
+    surface, exceeded a limit or ended with a non-finite cost."""
+    parts = [f"{_WHY[f]} in {counts.get(f, 0)} of {n_runs} runs" for f in _WHY
+             if counts.get(f, 0) > MAX_FAILED_FRACTION * n_runs]
+    return "; ".join(parts) or None
+
+
 def infeasibility(records: Sequence[Dict], robot: RobotConfig) -> Optional[str]:
-    """Why the robot could not follow in a finished sweep, or None: some run
-    lost the laser's sight of the surface, exceeded a limit or ended with a
-    non-finite cost.  (A solve that falls back is counted per row, not a
-    verdict: the safe input keeps the run going.)"""
+    """:func:`failure_verdict` of the run records of a finished sweep.  (A
+    solve that falls back is counted per row, not a verdict: the safe input
+    keeps the run going.)"""
     counts = {f: 0 for f in FAILURES}
     for r in records:
         for f in run_failures(r, robot):
             counts[f] += 1
-    why = {"laser_lost": "the laser lost the surface", "limits": "a limit was exceeded",
-           "nonfinite": "the cost became non-finite"}
-    parts = [f"{why[f]} in {counts[f]} of {len(records)} runs" for f in why if counts[f]]
-    return "; ".join(parts) or None
+    return failure_verdict(counts, len(records))
