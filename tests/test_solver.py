@@ -457,8 +457,7 @@ def test_ls_batch_changes_nothing_but_speed(small, width):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     backtracks = 0
     for _, kind, horizon, (data, warm) in [c for c in stalled_ocps() if c[0] == "ground_truth_N30_s8_k558"]:
-        st = _st(kind, horizon)
-        one = [jax.jit(lambda d, w, c=c: solver.solve(st, c, d, w))(data, warm) for c in (CFG.mpc, cfg)]
+        one = [jax.jit(lambda d, w, c=c: solver.solve(_st(kind, horizon), c, d, w))(data, warm) for c in (CFG.mpc, cfg)]
         backtracks += int(one[0][2].backtracks)
         for a, b in zip(jax.tree.leaves(one[0]), jax.tree.leaves(one[1])):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
