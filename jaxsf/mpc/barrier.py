@@ -327,34 +327,32 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     # Gauss-Newton Hessian (always positive definite) is used.
     Q = Q_gn + 2.0 * c * s.S
     eye = m[:, :, None] * jnp.eye(Q.shape[-1])
-
     width = pb.bnds[3] - pb.bnds[2]
 
-    def solve_with(delta, QQ):
-        QQ, RR = (QQ, R) if delta is None else (QQ + delta * eye, R + delta * m)
-        dU, dX = qp_step(pb.cfg, pb.st.dt, QQ, q, RR, r, n_active=pb.n_act)
-        ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
-        # Where the Hessian is indefinite nearby (the last step was
-        # corrected, or this one is) it can be positive definite yet nearly
-        # singular: a step longer than the input box then follows that
-        # near-null direction, not the optimum, so delta grows until the
-        # step fits the box.
-        fits = jnp.all(jnp.abs(dU) <= width)
-        return dU, dX, ok & (fits | ((s.delta == 0.0) if delta is None else False))
+    def solve_with(delta):
+        """The step with the Hessian shifted by delta I (0.0: exact), whether it is finite and fits the input box."""
+        dU, dX = qp_step(pb.cfg, pb.st.dt, Q + delta * eye, q, R + delta * m, r, n_active=pb.n_act)
+        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)), jnp.all(jnp.abs(dU) <= width)
 
-    dU, dX, ok = solve_with(None, Q)
+    # Where the Hessian is indefinite nearby (the last step was corrected,
+    # or this one is) it can be positive definite yet nearly singular: a
+    # step longer than the input box then follows that near-null direction,
+    # not the optimum, so delta grows until the step fits the box.
+    dU, dX, finite, fits = solve_with(0.0)
+    ok = finite & (fits | (s.delta == 0.0))
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
     first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
 
     def corrected(c_):
         k, delta, _, _, _ = c_
         delta = jnp.where(k == 0, first, grow * delta)
-        return (k + 1, delta) + solve_with(delta, Q)
+        dU, dX, finite, fits = solve_with(delta)
+        return k + 1, delta, dU, dX, finite & fits
 
     _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), corrected,
                                               (jnp.asarray(0), jnp.asarray(0.0), dU, dX, ok))
     delta = jnp.where(ok, delta, 0.0)
-    dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: solve_with(None, Q_gn)[:2])
+    dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: qp_step(pb.cfg, pb.st.dt, Q_gn, q, R, r, n_active=pb.n_act))
     ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
     return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta)
 
