@@ -156,7 +156,13 @@ class MPCConfig:
     obj_scale: float = 1e4
     max_iter: int = 60
     max_ls: int = 12  # backtracking steps per iteration
-    mu_init: float = 1e-4  # initial barrier parameter of a warm start (scaled problem)
+    # Initial barrier parameter of a warm start (scaled problem).  The shifted
+    # previous solution lies near the central path of mu = tol / 10; a larger
+    # start pulls it back into the interior, and the monotone rule then
+    # spends about one barrier subproblem (2-5 iterations) per decade on the
+    # way down.  A warm start far from the new optimum is caught by the
+    # blocked-step rule, which raises mu (jaxsf.mpc.solver).
+    mu_init: float = 1e-9
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
     # Linear solver of the barrier QP: "riccati" (the recursion as lax.scan
     # over the stages; CPUs) or "fused" (the same recursion as one

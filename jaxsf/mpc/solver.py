@@ -26,7 +26,9 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   reduced Hessian), so the line search is well defined;
 * the barrier parameter follows IPOPT's monotone (Fiacco-McCormick) rule
   mu <- max(tol/10, min(kappa_mu mu, mu^theta_mu)) once the barrier
-  subproblem is solved to kappa_eps mu;
+  subproblem is solved to kappa_eps mu; a warm start begins at
+  ``mu_init`` (1e-9, close to where the previous solve ended), a cold one
+  at ``mu_cold``;
 * blocked steps: with lambda = 1e-9 the inputs are nearly free, so where the
   optimum moves far (e.g. onto the velocity limits) the Newton step can be
   orders of magnitude too long and fraction-to-boundary cuts it to ~1e-3;
