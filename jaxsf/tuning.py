@@ -1,19 +1,25 @@
 """Gradient-based tuning of the MPC weights and the estimator's mu through the closed loop.
 
 The objective is the scenario's J (Table I weights, true task errors, summed over the
-run) as a function of the *MPC's own* cost weights w_1..w_5, lambda and the
-estimator's regularisation mu, all log-parametrised (:class:`TuneParams`),
-so every value stays positive and Adam's steps are relative changes.
+run), or J_follow (the same sum from t = follow_start on), as a function of the
+*MPC's own* cost weights w_1..w_5, lambda and the estimator's regularisation
+mu, all log-parametrised (:class:`TuneParams`), so every value stays positive
+and Adam's steps are relative changes.
 
     J(theta) = sum_k dt [e_true(x_{k+1})^T W_I e_true(x_{k+1}) + lam_I u_k^T u_k]
+
+At a long horizon the MPC already minimises (nearly) this J, so there is
+little to gain; tuning pays where the horizon is short and the MPC
+short-sighted (N = 5, 10).
 
 ``jax.grad`` goes through the whole closed loop (:mod:`jaxsf.loop.closed_loop` with
 ``LoopStatic.differentiable``): the laser (fixed Newton iterations) and the
 estimator (the RBFN's 10 LM trials in a fori_loop, the quadratic's QR) are
 differentiated as they run; the MPC by the implicit function theorem at its
-solution (:mod:`jaxsf.mpc.implicit`), never through its iterations; the warm start
-carries no gradient; each step is rematerialised in the backward pass
-(``jax.checkpoint``), so memory is O(steps x loop state).
+solution (:mod:`jaxsf.mpc.implicit`), never through its iterations; the MPC's
+warm start carries no gradient, the estimator's warm start one truncated to
+``LoopStatic.estimate_window`` steps; each step is rematerialised in the
+backward pass (``jax.checkpoint``), so memory is O(steps x loop state).
 
 Note: J is invariant to scaling w and lambda together (the MPC's minimiser
 does not change), so the gradient along log w + log lambda = const is zero:
@@ -36,11 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsf import validate
-from jaxsf.config import ExperimentConfig, MODEL_KINDS, TaskConfig
+from jaxsf.config import ExperimentConfig, MODEL_KINDS, TaskConfig, replica_offset
 from jaxsf.loop import closed_loop as sim
 from jaxsf.mpc import tasks
 from jaxsf.mpc.tasks import N_TASKS
 from jaxsf.surface import spline as surfaces
+from jaxsf.sweep.store import atomic_write_bytes
 
 TRAIN_SEEDS = tuple(range(100, 110))  # docs/scenario.md: tuning trains on 100..109
 EVAL_SEEDS = tuple(range(10))  # ... and reports on 0..9
@@ -74,38 +81,73 @@ def apply_params(theta: TuneParams, run: sim.RunParams) -> sim.RunParams:
     return run._replace(task=task, est_mu=jnp.exp(theta.log_mu))
 
 
-def closed_loop_cost(static: sim.LoopStatic, run: sim.RunParams, theta: TuneParams, n_steps: int):
-    """J of one run of ``n_steps`` (static) steps with the MPC tuned by theta.
+OBJECTIVES = ("J", "J_follow")  # what tuning minimises: the whole run's J, or J_follow (t >= follow_start)
+
+
+def objective_start(cfg: ExperimentConfig, objective: str, n_steps: int) -> int:
+    """First step summed by ``objective`` over a run of ``n_steps``: 0 for J,
+    ``cfg.sim.follow_step`` for J_follow (which must leave at least one step)."""
+    validate.one_of("objective", objective, OBJECTIVES)
+    if objective == "J":
+        return 0
+    start = cfg.sim.follow_step
+    if not start < n_steps:
+        raise ValueError(f"objective J_follow sums the steps from {start} (t >= {cfg.sim.follow_start} s) on: "
+                         f"steps must be > {start}, got {n_steps}")
+    return start
+
+
+def closed_loop_cost(static: sim.LoopStatic, run: sim.RunParams, theta: TuneParams, n_steps: int,
+                     start: int = 0):
+    """The stage costs of one run, summed over steps start..n_steps-1 (static):
+    J for start = 0, J_follow for start = follow_step; the MPC tuned by theta.
 
     ``static.differentiable`` must be True for reverse-mode (jax.grad); its
     value is the same either way."""
     _, log = sim.closed_loop(static, apply_params(theta, run), n_steps)
-    return jnp.sum(log.cost)
+    return jnp.sum(log.cost[start:])
 
 
-def make_runs(seeds: Sequence[int], cfg: ExperimentConfig, horizon: int) -> sim.RunParams:
-    """RunParams batched over ``seeds`` (leading axis), true surfaces of those seeds."""
+def make_runs(seeds: Sequence[int], cfg: ExperimentConfig, horizon: int, replicas: int = 1) -> sim.RunParams:
+    """RunParams batched over ``seeds`` x replicas 0..replicas-1 (leading axis,
+    seed-major), true surfaces of those seeds; replica r starts from
+    q_0 + d_r (:func:`jaxsf.config.replica_offset`, replica 0 unperturbed)."""
+    validate.int_in("replicas", replicas, 1)
     frame = surfaces.surface_frame(cfg.surface)
-    runs = [sim.make_run(surfaces.make_bspline(int(s), cfg.surface), frame, cfg, horizon, seed=int(s))
-            for s in seeds]
+    runs = [sim.make_run(surfaces.make_bspline(int(s), cfg.surface), frame, cfg, horizon, seed=int(s),
+                         q0_offset=None if replicas == 1 else replica_offset(int(s), r))
+            for s in seeds for r in range(replicas)]
     return jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
 
 
-def batch_cost_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
-    """jit((theta, runs) -> per-run J (B,)), vmapped over the batch of runs."""
+def batch_costs_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
+    """jit((theta, runs) -> (J (B,), J_follow (B,))) of the batch of runs."""
+    start = static.cfg.sim.follow_step
+
     @jax.jit
     def f(theta, runs):
-        return jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps))(runs)
+        def one(r):
+            _, log = sim.closed_loop(static, apply_params(theta, r), n_steps)
+            return jnp.sum(log.cost), jnp.sum(log.cost[start:])
+        return jax.vmap(one)(runs)
     return f
 
 
-def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
-    """jit((theta, runs) -> (mean J, dmeanJ/dtheta, per-run J)).  ``static``
-    is made differentiable here."""
+def batch_cost_fn(static: sim.LoopStatic, n_steps: int, start: int = 0) -> Callable:
+    """jit((theta, runs) -> per-run cost from step ``start`` (B,)), vmapped over the runs."""
+    @jax.jit
+    def f(theta, runs):
+        return jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps, start))(runs)
+    return f
+
+
+def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int, start: int = 0) -> Callable:
+    """jit((theta, runs) -> (mean cost, d mean cost / d theta, per-run cost))
+    of the cost from step ``start``.  ``static`` is made differentiable here."""
     static = static._replace(differentiable=True)
 
     def mean_cost(theta, runs):
-        J = jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps))(runs)
+        J = jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps, start))(runs)
         return jnp.mean(J), J
 
     vg = jax.value_and_grad(mean_cost, has_aux=True)
@@ -142,56 +184,88 @@ def adam_step(theta: TuneParams, grad: TuneParams, state: AdamState, lr: float,
 
 
 class TuneResult(NamedTuple):
-    theta: TuneParams  # the best iterate (lowest training J)
-    history: list  # per evaluated iterate: dict(iter, J, J_per_run, theta, grad_norm, seconds)
+    theta: TuneParams  # the best iterate (lowest training objective)
+    history: list  # per evaluation: dict(iter, J, J_per_run, accepted, lr, theta, grad, grad_norm, seconds, ...)
     wall_s: float  # total wall time of the tuning loop [s]
+    train_s: float  # of which the training evaluations (value and gradient) [s]
 
 
-def tune(static: sim.LoopStatic, runs: sim.RunParams, theta0: TuneParams, iters: int, n_steps: int,
-         lr: float = 0.1, progress: bool = True, callback: Callable | None = None,
-         max_seconds: float | None = None) -> TuneResult:
-    """Adam on the mean training J over the batch ``runs``, ``iters`` updates.
+def tune(vg: Callable, runs: sim.RunParams, theta0: TuneParams, iters: int, lr: float = 0.1,
+         shrink: float = 0.5, progress: bool = True, desc: str = "tune", held_out: Callable | None = None,
+         callback: Callable | None = None, max_seconds: float | None = None) -> TuneResult:
+    """Adam with a backtracking step on the mean training objective, ``iters``
+    evaluations after the one at theta0.
 
-    Each iteration evaluates J and its gradient at the current theta (so the
-    history holds iters + 1 points, the last one without an update) and keeps
-    the best iterate.  The loss Adam sees is J / J(theta0), which leaves the
-    steps unchanged (Adam is invariant to a constant scale) but makes eps
-    meaningful.  ``progress``: a tqdm bar.  ``callback(record)`` after each
-    evaluation (e.g. to save a partial curve).  ``max_seconds``: no new
-    iteration starts after this much wall time (the history says how many ran)."""
-    vg = batch_value_and_grad_fn(static, n_steps)
-    theta, state = theta0, adam_init(theta0)
-    history, best, best_J, J0 = [], theta0, math.inf, None
+    ``vg``: (theta, runs) -> (mean objective, gradient, per-run objective), as
+    :func:`batch_value_and_grad_fn` makes it.  Each iteration proposes one Adam
+    step from the best iterate so far and evaluates the objective and its
+    gradient there.  A proposal that lowers the objective is accepted (theta,
+    the Adam moments and the gradient move on); one that does not is
+    rejected and the step length is multiplied by ``shrink`` (0 < shrink < 1)
+    for the next proposal, which starts from the same point with the same
+    moments.  So the returned theta is always the best evaluated one and the
+    objective never rises unnoticed: the history records every proposal.
+
+    The loss Adam sees is J / J(theta0), which leaves the steps unchanged
+    (Adam is invariant to a constant scale) but makes eps meaningful.
+    ``held_out(theta) -> dict`` (e.g. held-out J and J_follow per seed) is
+    recorded for theta0 and every accepted iterate.  ``progress``: a tqdm bar
+    (when tqdm is installed).  ``callback(record)`` after each evaluation.
+    ``max_seconds``: no new iteration starts after this much wall time."""
+    validate.int_in("iters", iters, 0)
+    validate.finite("lr", lr, lower=0.0, strict=True)
+    if not 0.0 < shrink < 1.0:
+        raise ValueError(f"shrink must be in (0, 1), got {shrink}")
     t_start = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=iters + 1, desc=f"tune {static.kind} N={static.horizon}", unit="it")
+    bar = _bar(progress, iters + 1, desc)
+    history, train_s = [], 0.0
+    best = state = g_best = J0 = None
+    best_J, step = math.inf, lr
     for it in range(iters + 1):
+        if it == 0:
+            theta, cand_state = theta0, adam_init(theta0)
+        else:
+            theta, cand_state = adam_step(best, jax.tree.map(lambda x: x / J0, g_best), state, step)
         t0 = time.perf_counter()
         val, g, J = vg(theta, runs)
         val = float(val)
+        dt = time.perf_counter() - t0
+        train_s += dt
         if not (math.isfinite(val) and all(bool(jnp.all(jnp.isfinite(x))) for x in g)):
-            raise FloatingPointError(f"non-finite J or gradient at iteration {it}: J={val}")
-        J0 = val if J0 is None else J0
-        rec = dict(iter=it, J=val, J_per_run=[float(x) for x in J], theta=_theta_dict(theta),
-                   grad=_theta_dict(g), grad_norm=float(jnp.sqrt(sum(jnp.sum(x * x) for x in g))),
-                   seconds=time.perf_counter() - t0)
+            raise FloatingPointError(f"non-finite objective or gradient at iteration {it}: {val}")
+        accepted = val < best_J
+        rec = dict(iter=it, J=val, J_per_run=[float(x) for x in J], accepted=accepted, lr=0.0 if it == 0 else step,
+                   theta=_theta_dict(theta), grad=_theta_dict(g),
+                   grad_norm=float(jnp.sqrt(sum(jnp.sum(x * x) for x in g))), seconds=dt)
+        if accepted:
+            best, best_J, state, g_best = theta, val, cand_state, g
+            J0 = val if J0 is None else J0
+            if held_out is not None:
+                rec["held_out"] = held_out(theta)
+        else:
+            step *= shrink
         history.append(rec)
-        if val < best_J:
-            best, best_J = theta, val
         if callback is not None:
             callback(rec)
         if bar is not None:
-            bar.set_postfix(J=f"{val:.4e}", rel=f"{val / J0:.4f}")
+            bar.set_postfix(J=f"{val:.4e}", rel=f"{best_J / J0:.4f}", step=f"{step:.3g}")
             bar.update(1)
         if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
             break
-        if it < iters:
-            theta, state = adam_step(theta, jax.tree.map(lambda x: x / J0, g), state, lr)
     if bar is not None:
         bar.close()
-    return TuneResult(best, history, time.perf_counter() - t_start)
+    return TuneResult(best, history, time.perf_counter() - t_start, train_s)
+
+
+def _bar(progress: bool, total: int, desc: str):
+    """A tqdm progress bar, or None (not asked for, or tqdm not installed)."""
+    if not progress:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, desc=desc, unit="it")
 
 
 def _theta_dict(theta: TuneParams) -> dict:
@@ -225,11 +299,10 @@ def weights_record(theta: TuneParams, model: str, horizon: int, base: TaskConfig
 
 def save_weights(path, theta: TuneParams, model: str, horizon: int, base: TaskConfig = TaskConfig(),
                  **meta) -> dict:
-    """Write tuned values as plain JSON; ``meta`` (JSON-able) is stored alongside.
+    """Write tuned values as plain JSON (atomically); ``meta`` (JSON-able) is stored alongside.
     Returns the record written."""
     rec = weights_record(theta, model, horizon, base, **meta)
-    with open(path, "w") as f:
-        json.dump(rec, f, indent=1, allow_nan=False)
+    atomic_write_bytes(str(path), json.dumps(rec, indent=1, allow_nan=False).encode())
     return rec
 
 
@@ -301,12 +374,24 @@ def tuned_run(run: sim.RunParams, tuned: TunedWeights, cfg: ExperimentConfig) ->
 
 def evaluate(static: sim.LoopStatic, seeds: Sequence[int], thetas: Sequence[TuneParams],
              n_steps: int | None = None):
-    """J per seed (len(thetas), len(seeds)) of full closed loops (the fast,
-    non-differentiable path) with the MPC tuned by each theta, against the
-    true surfaces with Table I weights (``static.cfg.task`` must be Table I:
-    that is the evaluation J of :mod:`jaxsf.loop.closed_loop`)."""
+    """(J, J_follow), each (len(thetas), len(seeds)), of full closed loops (the
+    fast, non-differentiable path) with the MPC tuned by each theta, against
+    the true surfaces with Table I weights (``static.cfg.task`` must be Table
+    I: that is the evaluation J of :mod:`jaxsf.loop.closed_loop`)."""
+    f = held_out_fn(static, seeds, n_steps)
+    out = [f(th) for th in thetas]
+    return tuple(np.stack([np.asarray(o[k]) for o in out]) for k in ("J", "J_follow"))
+
+
+def held_out_fn(static: sim.LoopStatic, seeds: Sequence[int], n_steps: int | None = None) -> Callable:
+    """theta -> dict(J=[per seed], J_follow=[per seed]) of full closed loops on
+    ``seeds`` (see :func:`evaluate`); the runs are built once."""
     n = static.cfg.sim.n_steps if n_steps is None else n_steps
     static = static._replace(differentiable=False)
     runs = make_runs(seeds, static.cfg, static.horizon)
-    f = batch_cost_fn(static, n)
-    return np.stack([np.asarray(f(th, runs)) for th in thetas])
+    f = batch_costs_fn(static, n)
+
+    def held_out(theta):
+        J, Jf = f(theta, runs)
+        return dict(J=[float(x) for x in J], J_follow=[float(x) for x in Jf])
+    return held_out

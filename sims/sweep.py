@@ -51,7 +51,8 @@ def parse(argv):
                    help="plant (default: the paper's double integrator)")
     p.add_argument("--sensor", default="exact", choices=("exact", "mjx-ray"),
                    help="laser: exact B-spline intersection (default) or mjx.ray against surface meshes")
-    p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune)")
+    p.add_argument("--weights", default=None, help="tuned MPC weights JSON (from sims.tune): adds J and J_follow of "
+                                                   "its model and horizon, tuned beside Table I, to the report")
     p.add_argument("--bench", default=None, help="bench_mpc.json of sims.bench_mpc: FATROP's times beside the "
                                                  "sweep's own in Fig. 6")
     p.add_argument("--trace", default=None, help="run to plot traces for, e.g. rbfn_N20_s0 (default: first run)")
@@ -66,6 +67,8 @@ def parse(argv):
         p.error(f"--figure-workers must be >= 0, got {args.figure_workers}")
     if not 0 <= args.replicas <= 1000:
         p.error(f"--replicas must be in [0, 1000], got {args.replicas}")
+    if args.weights is not None and not os.path.isfile(args.weights):
+        p.error(f"--weights {args.weights}: no such file")
     if args.bench is not None and not os.path.isfile(args.bench):
         p.error(f"--bench {args.bench}: no such file")
     return args
@@ -115,11 +118,31 @@ def configs(args, amplitude=None):
     if amp is not None:
         cfg = cfg.replace(surface=dataclasses.replace(cfg.surface, amplitude=amp))
     cfg = apply_solver_options(apply_sets(cfg, args.set), args)
-    if args.weights:
-        from jaxsf.tuning import load_weights
-
-        cfg = cfg.replace(task=load_weights(args.weights))
     return cfg, sweep
+
+
+def tuned_report(path, cfg, seeds, out):
+    """J and J_follow per surface of the tuned file's model at its horizon with
+    Table I's and with the tuned weights, side by side (printed, and written to
+    out/tuned.json).  The tuned values drive the MPC only; J is Table I's."""
+    from jaxsf import tuning
+    from jaxsf.loop import closed_loop as sim
+    from jaxsf.sweep import atomic_write_json
+    from sims.tune import held_out_table
+
+    tuned = tuning.load_weights(path)
+    static = sim.LoopStatic(tuned.model, tuned.horizon, cfg)
+    J, Jf = tuning.evaluate(static, seeds, [tuning.initial_params(cfg, tuned.model),
+                                            tuning.params_from_weights(tuned, cfg)])
+    base, mine = dict(J=J[0].tolist(), J_follow=Jf[0].tolist()), dict(J=J[1].tolist(), J_follow=Jf[1].tolist())
+    print(f"\ntuned weights {path} ({tuned.model}, N={tuned.horizon}, tuned on "
+          f"{tuned.meta.get('objective', 'J')}) against Table I, {cfg.sim.n_steps} steps:")
+    print(held_out_table(list(seeds), base, mine))
+    atomic_write_json(os.path.join(out, "tuned.json"),
+                      dict(weights_file=path, model=tuned.model, horizon=tuned.horizon, seeds=list(seeds),
+                           weights=list(tuned.task.weights), lam=tuned.task.lam, estimator_mu=tuned.estimator_mu,
+                           J_table_I=base["J"], J_tuned=mine["J"], J_follow_table_I=base["J_follow"],
+                           J_follow_tuned=mine["J_follow"]))
 
 
 def _plant_name(s: str) -> str:
@@ -337,7 +360,13 @@ def main(argv=None):
             print("\n" + roughness_table(per_amp))
         else:
             cfg, sweep = configs(args)
+            if args.weights:  # a bad file fails now, not after the sweep
+                from jaxsf.tuning import load_weights
+
+                load_weights(args.weights)
             one_sweep(args, cfg, sweep, args.out)
+            if args.weights:
+                tuned_report(args.weights, cfg, sweep.seeds, args.out)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

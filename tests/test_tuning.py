@@ -172,6 +172,92 @@ def test_closed_loop_gradient_in_lambda_matches_finite_differences():
     assert abs(g[_LOG_LAM] - fd[_LOG_LAM]) <= 1e-4 * abs(fd[_LOG_LAM]), (g[_LOG_LAM], fd[_LOG_LAM])
 
 
+def _replica_fd_cosine(window, n_steps, horizon, replicas, h):
+    """Cosine between the RBFN loop's gradient with the estimator's warm start
+    truncated to ``window`` steps and central differences (step h in the
+    log-parameters) of J averaged over ``replicas`` replicas of surface 100."""
+    static = sim.LoopStatic("rbfn", horizon, CFG, estimate_window=window)
+    runs = tuning.make_runs([100], CFG, horizon, replicas=replicas)
+    th0 = tuning.initial_params(CFG, "rbfn")
+    _, g, _ = tuning.batch_value_and_grad_fn(static, n_steps)(th0, runs)
+    f = tuning.batch_cost_fn(static, n_steps)
+    flat, unravel = ravel_pytree(th0)
+    g = np.asarray(ravel_pytree(g)[0])
+    fd = np.array([(float(jnp.mean(f(unravel(flat + h * e), runs))) - float(jnp.mean(f(unravel(flat - h * e), runs))))
+                   / (2 * h) for e in np.eye(flat.size)])
+    return float(g @ fd / (np.linalg.norm(g) * np.linalg.norm(fd)))
+
+
+@pytest.mark.slow
+def test_rbfn_windowed_gradient_matches_replica_averaged_finite_differences():
+    """The RBFN gradient through a 2-step window of the estimator's warm
+    start points along the finite-difference gradient of the replica-averaged
+    J (docs/scenario.md, "Sensitivity"; 4 replicas, 30 steps, N = 5):
+    cosine >= 0.9.  h = 1e-2 smooths the loop's round-off-sensitive J (at
+    1e-3 the differences themselves are noise: measured cosine 0.65 for a
+    cut warm start).  Measured: cosine 0.991 for window 2, 0.994 for 1
+    (cut), 0.066 for 3 and -0.05 without a cut (entries ~1e25)."""
+    assert _replica_fd_cosine(2, 30, 5, 4, 1e-2) >= 0.9
+
+
+def test_estimate_window_cuts_the_warm_start_gradient():
+    """d estimate_k / d estimate_{k-1} of the RBFN (warm-started LM) is cut
+    exactly at the steps k with k % window == 0: zero there, nonzero at the
+    others and without a cut (window 0)."""
+    run = jax.tree.map(lambda x: x[0], tuning.make_runs([100], CFG, 2))
+    plain = sim.LoopStatic("rbfn", 2, CFG)
+    # After 10 steps the warm-started fit wins over the cold restart (at step
+    # 2 it does not, and the derivative is 0 for every window).
+    s = jax.jit(lambda r: sim.loop_advance(plain, r, sim.loop_init(plain, r), 10)[0])(run)
+
+    def dep(window, k):
+        static = plain._replace(differentiable=True, estimate_window=window)
+
+        def est_of(params):
+            s2 = s._replace(est=s.est._replace(params=params), k=jnp.asarray(k))
+            return sim.loop_prepare(static, run, s2).est.params
+        J = jax.jacobian(est_of)(s.est.params)
+        return float(jnp.max(jnp.abs(ravel_pytree(J)[0])))
+
+    assert dep(3, 3) == 0.0 and dep(1, 4) == 0.0
+    assert dep(3, 4) > 0.0 and dep(0, 3) > 0.0
+
+
+def test_objective_start():
+    assert tuning.objective_start(CFG, "J", 30) == 0
+    assert tuning.objective_start(CFG, "J_follow", 600) == CFG.sim.follow_step == 200
+    with pytest.raises(ValueError, match="steps must be > 200, got 200"):
+        tuning.objective_start(CFG, "J_follow", 200)
+    with pytest.raises(ValueError, match="objective"):
+        tuning.objective_start(CFG, "J_max", 600)
+
+
+def test_backtracking_keeps_the_best_iterate():
+    """Too long a step on a quadratic bowl: every rise is rejected and halves
+    the step, every accepted value is below all before it, and the result is
+    the best evaluated theta."""
+    target = tuning.TuneParams(jnp.full(5, 0.3), jnp.asarray(-0.2), jnp.asarray(0.1))
+
+    def vg(theta, runs):
+        J = 1.0 + sum(jnp.sum((a - b) ** 2) for a, b in zip(theta, target))
+        return J, jax.grad(lambda th: sum(jnp.sum((a - b) ** 2) for a, b in zip(th, target)))(theta), J[None]
+
+    th0 = tuning.TuneParams(jnp.zeros(5), jnp.asarray(0.0), jnp.asarray(0.0))
+    res = tuning.tune(vg, None, th0, 30, lr=2.0, progress=False)
+    hist = res.history
+    assert any(not h["accepted"] for h in hist) and sum(h["accepted"] for h in hist) > 3
+    best = np.inf
+    for prev, h in zip([None] + hist[:-1], hist):
+        assert h["accepted"] == (h["J"] < best), h
+        if prev is not None:
+            assert h["lr"] == (prev["lr"] or 2.0) * (1.0 if prev["accepted"] else 0.5)
+        best = min(best, h["J"])
+    i = int(np.argmin([h["J"] for h in hist]))
+    assert np.allclose(ravel_pytree(res.theta)[0], ravel_pytree(tuning.TuneParams(
+        *(jnp.asarray(v) for v in hist[i]["theta"].values())))[0])
+    assert hist[i]["J"] < 0.1 * (hist[0]["J"] - 1.0) + 1.0
+
+
 # --------------------------------------------------------------- Adam
 
 def test_adam_minimises_a_quadratic():

@@ -48,11 +48,15 @@ class LoopStatic(NamedTuple):
     # in fixed iterations (fori_loop), each step rematerialised (jax.checkpoint)
     # so memory stays O(steps x state).  Same values as the default path.
     differentiable: bool = False
-    # With differentiable: no gradient through the estimator's warm start (the
-    # previous estimate); it still flows through the buffer and mu.  The RBFN's
+    # With differentiable: truncated backpropagation through the estimator's
+    # warm start (the previous estimate).  The gradient through it is cut at
+    # every step k with k % estimate_window == 0, so a step's cost reaches
+    # back through at most estimate_window - 1 earlier estimates (blocks of
+    # estimate_window steps); it always flows through the buffer and mu.
+    # 0: never cut (the exact gradient); 1: cut at every step.  The RBFN's
     # warm-started LM chain has derivatives that grow exponentially with the
     # steps (~1e25 after 30), so its exact gradient is useless for tuning.
-    detach_estimate: bool = False
+    estimate_window: int = 0
     # Read the wall clock around the estimator update and the MPC solve
     # (jaxsf.loop.clock), logged as StepLog.est_time / mpc_time.  Single-instance
     # times where the loop runs unbatched (the CPU sweep runs run by run).
@@ -193,8 +197,10 @@ def loop_prepare(static: LoopStatic, run: RunParams, s: LoopState) -> Prepared:
     with jax.named_scope("sf_estimate"):
         # Step 0 uses the estimate of loop_init (buffer = first scan repeated).
         prev = s.est
-        if static.differentiable and static.detach_estimate:
-            prev = prev._replace(params=jax.lax.stop_gradient(prev.params))
+        if static.differentiable and static.estimate_window > 0:
+            cut = s.k % static.estimate_window == 0
+            prev = prev._replace(params=jax.tree.map(lambda p: jnp.where(cut, jax.lax.stop_gradient(p), p),
+                                                     prev.params))
 
         def update(prev, sc):
             return estimation.estimator_step(static.kind, prev, sc, cfg.estimator, mu=run.est_mu,
