@@ -333,3 +333,51 @@ def test_non_json_or_wrong_type_raises_value_error(tmp_path, text):
     p.write_text(text)
     with pytest.raises(ValueError, match="tuned weights"):
         tuning.load_weights(p)
+
+
+# --------------------------------------------------------------- CLI
+
+@pytest.mark.parametrize("args, message", [
+    (["--horizon", "0"], "--horizon must be an integer >= 1, got 0"),
+    (["--iters", "-1"], "--iters must be an integer >= 0, got -1"),
+    (["--steps", "0"], "--steps must be an integer >= 1, got 0"),
+    (["--estimator-window", "-2"], "--estimator-window must be an integer >= 0, got -2"),
+    (["--eval-steps", "0"], "--eval-steps must be an integer >= 1, got 0"),
+    (["--lr", "0"], "--lr must be a finite number > 0, got 0.0"),
+    (["--lr", "nan"], "--lr must be a finite number > 0, got nan"),
+    (["--shrink", "1"], "--shrink must be in (0, 1), got 1.0"),
+    (["--max-minutes", "0"], "--max-minutes must be > 0, got 0.0"),
+    (["--objective", "J_follow", "--steps", "150"], "--steps: objective J_follow sums the steps from 200"),
+])
+def test_tune_cli_names_the_bad_option_and_its_range(capsys, args, message):
+    from sims import tune
+
+    with pytest.raises(SystemExit) as e:
+        tune.parse_args(args)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_tune_cli_defaults():
+    from sims import tune
+
+    a = tune.parse_args([])
+    assert (a.horizon, a.objective, a.estimator_window, a.iters, a.steps) == (10, "J", 1, 20, 600)
+    assert (a.seeds, a.eval_seeds) == (list(range(100, 110)), list(range(10)))
+
+
+def test_sweep_refuses_a_missing_weights_file(capsys, tmp_path):
+    from sims import sweep
+
+    with pytest.raises(SystemExit):
+        sweep.parse(["--weights", str(tmp_path / "none.json")])
+    assert f"--weights {tmp_path / 'none.json'}: no such file" in capsys.readouterr().err
+
+
+def test_held_out_table_lists_both_metrics_and_ratios():
+    from sims.tune import held_out_table
+
+    t = held_out_table([0, 1], dict(J=[2.0, 4.0], J_follow=[1.0, 1.0]), dict(J=[1.0, 3.0], J_follow=[0.5, 2.0]))
+    lines = t.splitlines()
+    assert "0.500" in lines[1] and "0.750" in lines[2] and "2.000" in lines[2]
+    assert lines[-1] == "median per-seed ratio: J 0.625, J_follow 1.250"
