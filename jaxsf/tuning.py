@@ -199,17 +199,12 @@ def tune(vg: Callable, runs: sim.RunParams, theta0: TuneParams, iters: int, lr: 
     ``vg``: (theta, runs) -> (mean objective, gradient, per-run objective), as
     :func:`batch_value_and_grad_fn` makes it.  Each iteration proposes one Adam
     step from the best iterate so far and evaluates the objective and its
-    gradient there.  A proposal that lowers the objective is accepted and
-    becomes the best iterate; one that does not is rejected and the step
-    length is multiplied by ``shrink`` (0 < shrink < 1).  The Adam moments
-    take in the gradient of every proposal, accepted or not: the closed-loop
-    J is rough at small scales (active-set changes; measured on the
-    quadratic at N = 10, the gradient norm jumps 1e-3 -> 2 -> 0.4 between
-    points 1e-3 apart), so the direction at one point can be an ascent
-    direction at every step length, and averaging the gradients around it
-    is what turns the next proposal.  The returned theta is always the best
-    evaluated one and the objective never rises unnoticed: the history
-    records every proposal.
+    gradient there.  A proposal that lowers the objective is accepted (theta,
+    the Adam moments and the gradient move on); one that does not is
+    rejected and the step length is multiplied by ``shrink`` (0 < shrink < 1)
+    for the next proposal, which starts from the same point with the same
+    moments.  So the returned theta is always the best evaluated one and the
+    objective never rises unnoticed: the history records every proposal.
 
     The loss Adam sees is J / J(theta0), which leaves the steps unchanged
     (Adam is invariant to a constant scale) but makes eps meaningful.
@@ -224,13 +219,13 @@ def tune(vg: Callable, runs: sim.RunParams, theta0: TuneParams, iters: int, lr: 
     t_start = time.perf_counter()
     bar = _bar(progress, iters + 1, desc)
     history, train_s = [], 0.0
-    best = g_last = J0 = None
-    best_J, step, state = math.inf, lr, adam_init(theta0)
+    best = state = g_best = J0 = None
+    best_J, step = math.inf, lr
     for it in range(iters + 1):
         if it == 0:
-            theta = theta0
+            theta, cand_state = theta0, adam_init(theta0)
         else:
-            theta, state = adam_step(best, jax.tree.map(lambda x: x / J0, g_last), state, step)
+            theta, cand_state = adam_step(best, jax.tree.map(lambda x: x / J0, g_best), state, step)
         t0 = time.perf_counter()
         val, g, J = vg(theta, runs)
         val = float(val)
@@ -242,9 +237,8 @@ def tune(vg: Callable, runs: sim.RunParams, theta0: TuneParams, iters: int, lr: 
         rec = dict(iter=it, J=val, J_per_run=[float(x) for x in J], accepted=accepted, lr=0.0 if it == 0 else step,
                    theta=_theta_dict(theta), grad=_theta_dict(g),
                    grad_norm=float(jnp.sqrt(sum(jnp.sum(x * x) for x in g))), seconds=dt)
-        g_last = g
         if accepted:
-            best, best_J = theta, val
+            best, best_J, state, g_best = theta, val, cand_state, g
             J0 = val if J0 is None else J0
             if held_out is not None:
                 rec["held_out"] = held_out(theta)
