@@ -381,3 +381,16 @@ def test_held_out_table_lists_both_metrics_and_ratios():
     lines = t.splitlines()
     assert "0.500" in lines[1] and "0.750" in lines[2] and "2.000" in lines[2]
     assert lines[-1] == "median per-seed ratio: J 0.625, J_follow 1.250"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--horizon", "0"], "--horizon must be an integer >= 1, got 0"),
+    (["--estimator-window", "-1"], "--estimator-window must be an integer >= 0, got -1"),
+    (["--offsets", "0.2", "inf"], "--offsets must be finite numbers"),
+])
+def test_landscape_cli_names_the_bad_option(capsys, args, message):
+    from sims import tune_landscape
+
+    with pytest.raises(SystemExit):
+        tune_landscape.parse_args(args)
+    assert message in capsys.readouterr().err
