@@ -179,12 +179,14 @@ def _replica_fd_cosine(window, n_steps, horizon, replicas, h):
     static = sim.LoopStatic("rbfn", horizon, CFG, estimate_window=window)
     runs = tuning.make_runs([100], CFG, horizon, replicas=replicas)
     th0 = tuning.initial_params(CFG, "rbfn")
-    _, g, _ = tuning.batch_value_and_grad_fn(static, n_steps)(th0, runs)
-    f = tuning.batch_cost_fn(static, n_steps)
+    vg = tuning.batch_value_and_grad_fn(static, n_steps)
+    _, g, _ = vg(th0, runs)
+    # The differences use the values of the same program (one compilation,
+    # not two): its value is the forward loop's.
+    f = lambda th: float(vg(th, runs)[0])  # noqa: E731
     flat, unravel = ravel_pytree(th0)
     g = np.asarray(ravel_pytree(g)[0])
-    fd = np.array([(float(jnp.mean(f(unravel(flat + h * e), runs))) - float(jnp.mean(f(unravel(flat - h * e), runs))))
-                   / (2 * h) for e in np.eye(flat.size)])
+    fd = np.array([(f(unravel(flat + h * e)) - f(unravel(flat - h * e))) / (2 * h) for e in np.eye(flat.size)])
     return float(g @ fd / (np.linalg.norm(g) * np.linalg.norm(fd)))
 
 
@@ -196,7 +198,9 @@ def test_rbfn_windowed_gradient_matches_replica_averaged_finite_differences():
     cosine >= 0.9.  h = 1e-2 smooths the loop's round-off-sensitive J (at
     1e-3 the differences themselves are noise: measured cosine 0.65 for a
     cut warm start).  Measured: cosine 0.991 for window 2, 0.994 for 1
-    (cut), 0.066 for 3 and -0.05 without a cut (entries ~1e25)."""
+    (cut), 0.066 for 3 and -0.05 without a cut (entries ~1e25); at N = 2
+    window 2 gives -0.26, so the check holds for this loop, not for every
+    one.  88 s on one core, most of it the reverse-mode compilation."""
     assert _replica_fd_cosine(2, 30, 5, 4, 1e-2) >= 0.9
 
 
