@@ -172,6 +172,96 @@ def test_closed_loop_gradient_in_lambda_matches_finite_differences():
     assert abs(g[_LOG_LAM] - fd[_LOG_LAM]) <= 1e-4 * abs(fd[_LOG_LAM]), (g[_LOG_LAM], fd[_LOG_LAM])
 
 
+def _replica_fd_cosine(window, n_steps, horizon, replicas, h):
+    """Cosine between the RBFN loop's gradient with the estimator's warm start
+    truncated to ``window`` steps and central differences (step h in the
+    log-parameters) of J averaged over ``replicas`` replicas of surface 100."""
+    static = sim.LoopStatic("rbfn", horizon, CFG, estimate_window=window)
+    runs = tuning.make_runs([100], CFG, horizon, replicas=replicas)
+    th0 = tuning.initial_params(CFG, "rbfn")
+    vg = tuning.batch_value_and_grad_fn(static, n_steps)
+    _, g, _ = vg(th0, runs)
+    # The differences use the values of the same program (one compilation,
+    # not two): its value is the forward loop's.
+    f = lambda th: float(vg(th, runs)[0])  # noqa: E731
+    flat, unravel = ravel_pytree(th0)
+    g = np.asarray(ravel_pytree(g)[0])
+    fd = np.array([(f(unravel(flat + h * e)) - f(unravel(flat - h * e))) / (2 * h) for e in np.eye(flat.size)])
+    return float(g @ fd / (np.linalg.norm(g) * np.linalg.norm(fd)))
+
+
+@pytest.mark.slow
+def test_rbfn_windowed_gradient_matches_replica_averaged_finite_differences():
+    """The RBFN gradient through a 2-step window of the estimator's warm
+    start points along the finite-difference gradient of the replica-averaged
+    J (docs/scenario.md, "Sensitivity"; 4 replicas, 30 steps, N = 5):
+    cosine >= 0.9.  h = 1e-2 smooths the loop's round-off-sensitive J (at
+    1e-3 the differences themselves are noise: measured cosine 0.65 for a
+    cut warm start).  Measured: cosine 0.991 for window 2, 0.994 for 1
+    (cut), 0.066 for 3 and -0.05 without a cut (entries ~1e25); at N = 2
+    window 2 gives -0.26, so the check holds for this loop, not for every
+    one.  88 s on one core, most of it the reverse-mode compilation."""
+    assert _replica_fd_cosine(2, 30, 5, 4, 1e-2) >= 0.9
+
+
+def test_estimate_window_cuts_the_warm_start_gradient():
+    """d estimate_k / d estimate_{k-1} of the RBFN (warm-started LM) is cut
+    exactly at the steps k with k % window == 0: zero there, nonzero at the
+    others and without a cut (window 0)."""
+    run = jax.tree.map(lambda x: x[0], tuning.make_runs([100], CFG, 2))
+    plain = sim.LoopStatic("rbfn", 2, CFG)
+    # After 10 steps the warm-started fit wins over the cold restart (at step
+    # 2 it does not, and the derivative is 0 for every window).
+    s = jax.jit(lambda r: sim.loop_advance(plain, r, sim.loop_init(plain, r), 10)[0])(run)
+
+    def dep(window, k):
+        static = plain._replace(differentiable=True, estimate_window=window)
+
+        def est_of(params):
+            s2 = s._replace(est=s.est._replace(params=params), k=jnp.asarray(k))
+            return sim.loop_prepare(static, run, s2).est.params
+        J = jax.jacobian(est_of)(s.est.params)
+        return float(jnp.max(jnp.abs(ravel_pytree(J)[0])))
+
+    assert dep(3, 3) == 0.0 and dep(1, 4) == 0.0
+    assert dep(3, 4) > 0.0 and dep(0, 3) > 0.0
+
+
+def test_objective_start():
+    assert tuning.objective_start(CFG, "J", 30) == 0
+    assert tuning.objective_start(CFG, "J_follow", 600) == CFG.sim.follow_step == 200
+    with pytest.raises(ValueError, match="steps must be > 200, got 200"):
+        tuning.objective_start(CFG, "J_follow", 200)
+    with pytest.raises(ValueError, match="objective"):
+        tuning.objective_start(CFG, "J_max", 600)
+
+
+def test_backtracking_keeps_the_best_iterate():
+    """Too long a step on a quadratic bowl: every rise is rejected and halves
+    the step, every accepted value is below all before it, and the result is
+    the best evaluated theta."""
+    target = tuning.TuneParams(jnp.full(5, 0.3), jnp.asarray(-0.2), jnp.asarray(0.1))
+
+    def vg(theta, runs):
+        J = 1.0 + sum(jnp.sum((a - b) ** 2) for a, b in zip(theta, target))
+        return J, jax.grad(lambda th: sum(jnp.sum((a - b) ** 2) for a, b in zip(th, target)))(theta), J[None]
+
+    th0 = tuning.TuneParams(jnp.zeros(5), jnp.asarray(0.0), jnp.asarray(0.0))
+    res = tuning.tune(vg, None, th0, 30, lr=2.0, progress=False)
+    hist = res.history
+    assert any(not h["accepted"] for h in hist) and sum(h["accepted"] for h in hist) > 3
+    best = np.inf
+    for prev, h in zip([None] + hist[:-1], hist):
+        assert h["accepted"] == (h["J"] < best), h
+        if prev is not None:
+            assert h["lr"] == (prev["lr"] or 2.0) * (1.0 if prev["accepted"] else 0.5)
+        best = min(best, h["J"])
+    i = int(np.argmin([h["J"] for h in hist]))
+    assert np.allclose(ravel_pytree(res.theta)[0], ravel_pytree(tuning.TuneParams(
+        *(jnp.asarray(v) for v in hist[i]["theta"].values())))[0])
+    assert hist[i]["J"] < 0.1 * (hist[0]["J"] - 1.0) + 1.0
+
+
 # --------------------------------------------------------------- Adam
 
 def test_adam_minimises_a_quadratic():
@@ -247,3 +337,64 @@ def test_non_json_or_wrong_type_raises_value_error(tmp_path, text):
     p.write_text(text)
     with pytest.raises(ValueError, match="tuned weights"):
         tuning.load_weights(p)
+
+
+# --------------------------------------------------------------- CLI
+
+@pytest.mark.parametrize("args, message", [
+    (["--horizon", "0"], "--horizon must be an integer >= 1, got 0"),
+    (["--iters", "-1"], "--iters must be an integer >= 0, got -1"),
+    (["--steps", "0"], "--steps must be an integer >= 1, got 0"),
+    (["--estimator-window", "-2"], "--estimator-window must be an integer >= 0, got -2"),
+    (["--eval-steps", "0"], "--eval-steps must be an integer >= 1, got 0"),
+    (["--lr", "0"], "--lr must be a finite number > 0, got 0.0"),
+    (["--lr", "nan"], "--lr must be a finite number > 0, got nan"),
+    (["--shrink", "1"], "--shrink must be in (0, 1), got 1.0"),
+    (["--max-minutes", "0"], "--max-minutes must be > 0, got 0.0"),
+    (["--objective", "J_follow", "--steps", "150"], "--steps: objective J_follow sums the steps from 200"),
+])
+def test_tune_cli_names_the_bad_option_and_its_range(capsys, args, message):
+    from sims import tune
+
+    with pytest.raises(SystemExit) as e:
+        tune.parse_args(args)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_tune_cli_defaults():
+    from sims import tune
+
+    a = tune.parse_args([])
+    assert (a.horizon, a.objective, a.estimator_window, a.iters, a.steps) == (10, "J", 1, 20, 600)
+    assert (a.seeds, a.eval_seeds) == (list(range(100, 110)), list(range(10)))
+
+
+def test_sweep_refuses_a_missing_weights_file(capsys, tmp_path):
+    from sims import sweep
+
+    with pytest.raises(SystemExit):
+        sweep.parse(["--weights", str(tmp_path / "none.json")])
+    assert f"--weights {tmp_path / 'none.json'}: no such file" in capsys.readouterr().err
+
+
+def test_held_out_table_lists_both_metrics_and_ratios():
+    from sims.tune import held_out_table
+
+    t = held_out_table([0, 1], dict(J=[2.0, 4.0], J_follow=[1.0, 1.0]), dict(J=[1.0, 3.0], J_follow=[0.5, 2.0]))
+    lines = t.splitlines()
+    assert "0.500" in lines[1] and "0.750" in lines[2] and "2.000" in lines[2]
+    assert lines[-1] == "median per-seed ratio: J 0.625, J_follow 1.250"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--horizon", "0"], "--horizon must be an integer >= 1, got 0"),
+    (["--estimator-window", "-1"], "--estimator-window must be an integer >= 0, got -1"),
+    (["--offsets", "0.2", "inf"], "--offsets must be finite numbers"),
+])
+def test_landscape_cli_names_the_bad_option(capsys, args, message):
+    from sims import tune_landscape
+
+    with pytest.raises(SystemExit):
+        tune_landscape.parse_args(args)
+    assert message in capsys.readouterr().err
