@@ -152,14 +152,20 @@ _ALL_BUT_LAMBDA = [0, 1, 2, 3, 4, 6]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["quadratic", "ground_truth"])
-def test_closed_loop_gradient_matches_finite_differences(kind):
+@pytest.mark.parametrize("kind, h", [("quadratic", 2e-3), ("ground_truth", 1e-3)])
+def test_closed_loop_gradient_matches_finite_differences(kind, h):
     """Every tuned parameter but lambda (log w_1..w_5, log mu) on a 30-step
     loop with Table I's lambda = 1e-9, each to 1e-4 relative, no floor (mu has
     no effect for the ground truth: both exactly 0).  lambda itself is checked
     where J resolves it (next test): at 1e-9 its entry is 1e-7 of the largest
-    (1e-11 absolute), below what differences of J can resolve (measured 4 %)."""
-    g, fd = _fd_check(kind)
+    (1e-11 absolute), below what differences of J can resolve (measured 4 %).
+
+    The step h sits between rounding and the loop's active-set changes, which
+    make J piecewise smooth: the quadratic's log w_2 entry (2e-9) scatters by
+    up to 3e-4 relative at h = 1e-3 with the solver's path (rounding of J,
+    ~3e-16 absolute), by 7e-5 at 2e-3; the ground truth's log w_4 meets a
+    change within 2e-3 (9 % off there, exact to 1e-4 at 1e-3)."""
+    g, fd = _fd_check(kind, h=h)
     for i in _ALL_BUT_LAMBDA:
         assert abs(g[i] - fd[i]) <= 1e-4 * abs(fd[i]) or g[i] == fd[i] == 0.0, (i, g[i], fd[i])
 
