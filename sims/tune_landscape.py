@@ -10,8 +10,8 @@ The direction is d = -g / max|g|, g the training objective's gradient at Table I
 log-parameter by t; the offsets move one log-parameter at a time.  Every point
 is a full forward closed loop (the fast path) on the training seeds 100..109
 and the held-out seeds 0..9.  Writes DIR/landscape.json (every point) and
-DIR/landscape.png, and prints each point relative to Table I: where no point
-reaches a ratio, no step of the tuner can.
+DIR/landscape.png, and prints each point relative to Table I: a local map of
+what a tuner's steps of these sizes, along these directions, can reach.
 """
 from __future__ import annotations
 
