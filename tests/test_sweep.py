@@ -104,11 +104,13 @@ def test_mapped_sweep_equals_single_runs(model):
     * through the same compiled program (its batch filled with copies of
       itself): x and u to 1e-9 (measured: bitwise), so no run depends on the
       others;
-    * by a separately compiled batch of one: x to 1e-9 (measured: bitwise in
-      a fresh process; after other tests in the same process the two
-      compilations can differ in rounding, and the OCP's nearly flat
-      directions then move u by up to 2e-8 from step ~40 while x stays
-      within 1e-12, measured for the quadratic and the RBFN);
+    * by a separately compiled batch of one: x to 1e-9, over 50 steps for
+      the quadratic and the ground truth and over the first 15 for the RBFN
+      (with two XLA:CPU threads the two compilations differ in rounding,
+      2.8e-17 at step 18 for seed 3, N = 5; the OCP's nearly flat
+      directions move u by up to 2e-8 from step ~40 while x stays within
+      1e-12 for the quadratic, and the RBFN's LM fit amplifies the
+      difference to 7e-5 in x by step 50);
     * by the plain jitted closed loop (start state and loop in one jit): x to
       1e-9 over 50 steps for the quadratic and the ground truth and over the
       first 15 for the RBFN (measured: bitwise to step 20; then the LM fit
@@ -135,7 +137,7 @@ def test_mapped_sweep_equals_single_runs(model):
         log2 = single(sim.make_run(make_bspline(key.seed, cfg.surface), frame, cfg, key.horizon, seed=key.seed))
         np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log0.x[0]), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.u[i]), np.asarray(log0.u[0]), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(logs.x[i]), np.asarray(log1.x[0]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(logs.x[i])[:steps], np.asarray(log1.x[0])[:steps], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(logs.x[i])[:steps], np.asarray(log2.x)[:steps], rtol=0, atol=1e-9)
     u, qd = np.asarray(logs.u), np.asarray(logs.x)[..., 6:]
     assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= cfg.robot.u_max
