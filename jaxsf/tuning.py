@@ -133,14 +133,6 @@ def batch_costs_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
     return f
 
 
-def batch_cost_fn(static: sim.LoopStatic, n_steps: int, start: int = 0) -> Callable:
-    """jit((theta, runs) -> per-run cost from step ``start`` (B,)), vmapped over the runs."""
-    @jax.jit
-    def f(theta, runs):
-        return jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps, start))(runs)
-    return f
-
-
 def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int, start: int = 0) -> Callable:
     """jit((theta, runs) -> (mean cost, d mean cost / d theta, per-run cost))
     of the cost from step ``start``.  ``static`` is made differentiable here."""
