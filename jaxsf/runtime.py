@@ -32,6 +32,9 @@ so for the test session):
 * The persistent compilation cache (``compile_cache``: a folder, "" for none).
 * ``cpus``: pin this process to those cores (before JAX starts threads, which
   inherit the affinity).
+* ``platform``: the JAX platform to use (``jax_platforms``, e.g. "cpu" on a
+  GPU host, for work the host's cores do faster than the card: the tuning's
+  few long sequential closed loops, one per XLA CPU device).
 
 ``JAXSF_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` as the user set it.
 """
@@ -79,7 +82,8 @@ def backend_started() -> bool:
 
 
 def setup(*, cpu_devices: Optional[int] = None, single_thread: bool = False, gpu: bool = True,
-          compile_cache: Optional[str] = None, cpus: Optional[Iterable[int]] = None) -> bool:
+          compile_cache: Optional[str] = None, cpus: Optional[Iterable[int]] = None,
+          platform: Optional[str] = None) -> bool:
     """Apply the process-wide settings of the module docstring.  Returns
     whether the XLA flags can still take effect (False: a backend had
     already started, and only the other settings were applied)."""
@@ -103,6 +107,8 @@ def setup(*, cpu_devices: Optional[int] = None, single_thread: bool = False, gpu
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if platform is not None and effective:
+        jax.config.update("jax_platforms", platform)
     if compile_cache:
         jax.config.update("jax_compilation_cache_dir", compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

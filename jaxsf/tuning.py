@@ -120,34 +120,60 @@ def make_runs(seeds: Sequence[int], cfg: ExperimentConfig, horizon: int, replica
     return jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
 
 
+def _over_devices(fn, in_specs, out_specs):
+    """``fn`` run by every device of the default backend on its share of the
+    runs (leading axis "runs", split evenly; one device: the whole batch).
+    XLA:CPU devices run their shares on their own cores, so a CPU host with
+    ``jaxsf.runtime.setup(cpu_devices=K)`` runs K runs at a time."""
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("runs",))
+    mapped = jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+
+    def call(theta, runs):
+        b, n = jax.tree.leaves(runs)[0].shape[0], mesh.size
+        if b % n:
+            raise ValueError(f"runs: {b} runs do not split evenly over {n} devices; use a device count "
+                             f"that divides the number of runs")
+        return mapped(theta, runs)
+    return call
+
+
+_P = jax.sharding.PartitionSpec
+
+
 def batch_costs_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
-    """jit((theta, runs) -> (J (B,), J_follow (B,))) of the batch of runs."""
+    """jit((theta, runs) -> (J (B,), J_follow (B,))) of the batch of runs
+    (B split over the devices, :func:`_over_devices`)."""
     start = static.cfg.sim.follow_step
 
-    @jax.jit
-    def f(theta, runs):
+    def local(theta, runs):
         def one(r):
             _, log = sim.closed_loop(static, apply_params(theta, r), n_steps)
             return jnp.sum(log.cost), jnp.sum(log.cost[start:])
         return jax.vmap(one)(runs)
-    return f
+    return jax.jit(_over_devices(local, (_P(), _P("runs")), (_P("runs"), _P("runs"))))
 
 
 def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int, start: int = 0) -> Callable:
     """jit((theta, runs) -> (mean cost, d mean cost / d theta, per-run cost))
-    of the cost from step ``start``.  ``static`` is made differentiable here."""
+    of the cost from step ``start`` (B runs split over the devices,
+    :func:`_over_devices`; each device differentiates its share's sum).
+    ``static`` is made differentiable here."""
     static = static._replace(differentiable=True)
 
-    def mean_cost(theta, runs):
-        J = jax.vmap(lambda r: closed_loop_cost(static, r, theta, n_steps, start))(runs)
-        return jnp.mean(J), J
+    def local(theta, runs):
+        def total(th):
+            J = jax.vmap(lambda r: closed_loop_cost(static, r, th, n_steps, start))(runs)
+            return jnp.sum(J), J
+        (s, J), g = jax.value_and_grad(total, has_aux=True)(theta)
+        return jax.lax.psum(s, "runs"), jax.lax.psum(g, "runs"), J
 
-    vg = jax.value_and_grad(mean_cost, has_aux=True)
+    vg = _over_devices(local, (_P(), _P("runs")), (_P(), _P(), _P("runs")))
 
     @jax.jit
     def f(theta, runs):
-        (val, J), g = vg(theta, runs)
-        return val, g, J
+        s, g, J = vg(theta, runs)
+        b = J.shape[0]
+        return s / b, jax.tree.map(lambda x: x / b, g), J
     return f
 
 

@@ -1,4 +1,4 @@
-"""Command-line options shared by the sims scripts (solver speed settings)."""
+"""Command-line options shared by the sims scripts (solver speed settings, the tuning's devices)."""
 from __future__ import annotations
 
 import dataclasses
@@ -49,6 +49,39 @@ def apply_solver_options(cfg, args):
     picked = {"num_warps": getattr(args, "num_warps", None), "ls_batch": ls_batch(getattr(args, "ls_batch", None))}
     kw.update({f: v for f, v in picked.items() if v is not None})
     return cfg.replace(mpc=dataclasses.replace(cfg.mpc, **kw))
+
+
+def add_cpu_devices_option(p) -> None:
+    """--cpu-devices K: the tuning's runs on K XLA CPU devices."""
+    p.add_argument("--cpu-devices", type=int, default=None, metavar="K",
+                   help="run on the host CPU as K devices, each differentiating its share of the surfaces on its own "
+                        "core (K must divide the number of training and of held-out surfaces; a run is a long "
+                        "sequential loop, which a host's cores run faster than a GPU); default: the default "
+                        "backend's devices")
+
+
+def check_cpu_devices(p, a, *counts) -> None:
+    """p.error unless a.cpu_devices is None or an integer >= 1 dividing every count."""
+    k = a.cpu_devices
+    if k is None:
+        return
+    if k < 1:
+        p.error(f"--cpu-devices must be an integer >= 1, got {k}")
+    bad = [c for c in counts if c and c % k]
+    if bad:
+        p.error(f"--cpu-devices {k} must divide the number of surfaces ({', '.join(str(c) for c in counts if c)})")
+
+
+def setup_runtime(a, compile_cache: str) -> None:
+    """jaxsf.runtime.setup for a tuning tool: the default backend, or with
+    --cpu-devices K the host CPU as K single-threaded devices."""
+    from jaxsf import runtime
+
+    if a.cpu_devices is None:
+        runtime.setup(compile_cache=compile_cache)
+    else:
+        runtime.setup(compile_cache=compile_cache, cpu_devices=a.cpu_devices, single_thread=True, gpu=False,
+                      platform="cpu")
 
 
 SECTIONS = ("robot", "tool", "surface", "task", "mpc", "estimator", "sim")

@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxsf import tuning
 from jaxsf.config import MODEL_KINDS, ExperimentConfig
-from sims.common import add_solver_options, apply_solver_options
+from sims.common import add_cpu_devices_option, add_solver_options, apply_solver_options, check_cpu_devices, setup_runtime
 
 
 def parse_args(argv=None):
@@ -54,6 +54,7 @@ def parse_args(argv=None):
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop once this much wall time is spent (the iterations done are recorded)")
     add_solver_options(p)
+    add_cpu_devices_option(p)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", default="out/tune")
     a = p.parse_args(argv)
@@ -66,6 +67,7 @@ def parse_args(argv=None):
         p.error(f"--lr must be a finite number > 0, got {a.lr}")
     if not 0.0 < a.shrink < 1.0:
         p.error(f"--shrink must be in (0, 1), got {a.shrink}")
+    check_cpu_devices(p, a, len(a.seeds), len(a.eval_seeds))
     if a.max_minutes is not None and not a.max_minutes > 0:
         p.error(f"--max-minutes must be > 0, got {a.max_minutes}")
     try:
@@ -128,11 +130,10 @@ def held_out_table(seeds, base: dict, tuned: dict) -> str:
 
 
 def main(argv=None):
-    from jaxsf import runtime
     from sims.sweep import compile_cache_dir
 
     a = parse_args(argv)
-    runtime.setup(compile_cache=compile_cache_dir())
+    setup_runtime(a, compile_cache_dir())
     import jax
 
     from jaxsf.loop import closed_loop as sim
@@ -146,6 +147,8 @@ def main(argv=None):
     runs = tuning.make_runs(a.seeds, cfg, a.horizon)
     start = tuning.objective_start(cfg, a.objective, a.steps)
     device = jax.devices()[0].device_kind
+    if len(jax.devices()) > 1:
+        device = f"{len(jax.devices())} x {device}"
     print(f"tuning {a.model} N={a.horizon} on {a.objective}: {a.iters} iterations, lr {a.lr}, shrink {a.shrink}, "
           f"{a.steps} steps x seeds {a.seeds}"
           + (f", estimator warm-start gradient window {window}" if a.model == "rbfn" else "")

@@ -23,6 +23,7 @@ import numpy as np
 
 from jaxsf import tuning
 from jaxsf.config import MODEL_KINDS, ExperimentConfig
+from sims.common import add_cpu_devices_option, check_cpu_devices, setup_runtime
 
 NAMES = ("w1", "w2", "w3", "w4", "w5", "lambda", "mu")  # the flattened TuneParams, in order
 
@@ -37,8 +38,10 @@ def parse_args(argv=None):
     p.add_argument("--offsets", type=float, nargs="+", default=[-0.5, -0.2, 0.2, 0.5],
                    help="offsets of one log-parameter at a time")
     p.add_argument("--estimator-window", type=int, default=1, help="as for sims.tune (RBFN only)")
+    add_cpu_devices_option(p)
     p.add_argument("--out", default="out/landscape")
     a = p.parse_args(argv)
+    check_cpu_devices(p, a, len(tuning.TRAIN_SEEDS), len(tuning.EVAL_SEEDS))
     if a.horizon < 1:
         p.error(f"--horizon must be an integer >= 1, got {a.horizon}")
     if a.estimator_window < 0:
@@ -50,11 +53,10 @@ def parse_args(argv=None):
 
 
 def main(argv=None):
-    from jaxsf import runtime
     from sims.sweep import compile_cache_dir
 
     a = parse_args(argv)
-    runtime.setup(compile_cache=compile_cache_dir())
+    setup_runtime(a, compile_cache_dir())
     from jax.flatten_util import ravel_pytree
 
     from jaxsf.loop import closed_loop as sim

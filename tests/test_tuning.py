@@ -359,6 +359,9 @@ def test_non_json_or_wrong_type_raises_value_error(tmp_path, text):
     (["--shrink", "1"], "--shrink must be in (0, 1), got 1.0"),
     (["--max-minutes", "0"], "--max-minutes must be > 0, got 0.0"),
     (["--objective", "J_follow", "--steps", "150"], "--steps: objective J_follow sums the steps from 200"),
+    (["--cpu-devices", "0"], "--cpu-devices must be an integer >= 1, got 0"),
+    (["--cpu-devices", "3"], "--cpu-devices 3 must divide the number of surfaces (10, 10)"),
+    (["--cpu-devices", "5", "--eval-seeds", "0", "1"], "--cpu-devices 5 must divide the number of surfaces (10, 2)"),
 ])
 def test_tune_cli_names_the_bad_option_and_its_range(capsys, args, message):
     from sims import tune
@@ -398,6 +401,7 @@ def test_held_out_table_lists_both_metrics_and_ratios():
     (["--horizon", "0"], "--horizon must be an integer >= 1, got 0"),
     (["--estimator-window", "-1"], "--estimator-window must be an integer >= 0, got -1"),
     (["--offsets", "0.2", "inf"], "--offsets must be finite numbers"),
+    (["--cpu-devices", "4"], "--cpu-devices 4 must divide the number of surfaces (10, 10)"),
 ])
 def test_landscape_cli_names_the_bad_option(capsys, args, message):
     from sims import tune_landscape
@@ -405,3 +409,60 @@ def test_landscape_cli_names_the_bad_option(capsys, args, message):
     with pytest.raises(SystemExit):
         tune_landscape.parse_args(args)
     assert message in capsys.readouterr().err
+
+
+_SPLIT_CODE = """
+import json, sys
+from jaxsf import runtime
+runtime.setup(cpu_devices=2, single_thread=True, gpu=False, platform="cpu")
+import jax, numpy as np
+from jax.flatten_util import ravel_pytree
+from jaxsf import tuning
+from jaxsf.config import ExperimentConfig
+from jaxsf.loop import closed_loop as sim
+cfg = ExperimentConfig()
+static = sim.LoopStatic("quadratic", 3, cfg)
+runs = tuning.make_runs([100, 101], cfg, 3)
+th = tuning.initial_params(cfg, "quadratic")
+val, g, J = tuning.batch_value_and_grad_fn(static, 20)(th, runs)
+Jc, Jf = tuning.batch_costs_fn(static, 20)(th, runs)
+try:
+    tuning.batch_costs_fn(static, 20)(th, tuning.make_runs([100], cfg, 3))
+    err = ""
+except ValueError as e:
+    err = str(e)
+json.dump(dict(n=len(jax.devices()), val=float(val), g=[float(x) for x in ravel_pytree(g)[0]],
+               J=[float(x) for x in J], Jc=[float(x) for x in Jc], err=err), sys.stdout)
+"""
+
+
+def test_runs_split_over_cpu_devices_give_each_run_alone():
+    """Two runs split over 2 XLA CPU devices (a subprocess, the tuning
+    tools' --cpu-devices 2: one run per device) give the mean cost, its
+    gradient and the per-run costs of each run computed alone on this
+    session's one device: costs to 1e-8 relative, the gradient to 1e-5 per
+    entry.  The shares are combined by a sum and the rest is rounding: the
+    subprocess runs XLA:CPU single-threaded, which rounds differently, and
+    the closed loop carries that to 5.8e-10 in J and 7.7e-7 in the gradient
+    (measured; its smallest entry, log lambda, is 5e-5 of the largest); a
+    wrong combination is off by O(1).  An uneven split is refused, naming
+    the counts."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _SPLIT_CODE], capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout)
+    assert r["n"] == 2
+    assert r["err"] == "runs: 1 runs do not split evenly over 2 devices; use a device count that divides the number of runs"
+    static = sim.LoopStatic("quadratic", 3, CFG)
+    th = tuning.initial_params(CFG, "quadratic")
+    vg, costs = tuning.batch_value_and_grad_fn(static, 20), tuning.batch_costs_fn(static, 20)
+    alone = [vg(th, tuning.make_runs([s], CFG, 3)) for s in (100, 101)]
+    J = [float(a[2][0]) for a in alone]
+    g = np.mean([np.asarray(ravel_pytree(a[1])[0]) for a in alone], axis=0)
+    Jc = [float(costs(th, tuning.make_runs([s], CFG, 3))[0][0]) for s in (100, 101)]
+    np.testing.assert_allclose(r["J"], J, rtol=1e-8)
+    np.testing.assert_allclose(r["val"], np.mean(J), rtol=1e-8)
+    np.testing.assert_allclose(r["g"], g, rtol=1e-5, atol=0)
+    np.testing.assert_allclose(r["Jc"], Jc, rtol=1e-8)
