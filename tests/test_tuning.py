@@ -200,15 +200,16 @@ def _replica_fd_cosine(window, n_steps, horizon, replicas, h):
 @pytest.mark.slow
 def test_rbfn_windowed_gradient_matches_replica_averaged_finite_differences():
     """The RBFN gradient through a 2-step window of the estimator's warm
-    start points along the finite-difference gradient of the replica-averaged
-    J (docs/scenario.md, "Sensitivity"; 4 replicas, 30 steps, N = 5):
-    cosine >= 0.9.  h = 1e-2 smooths the loop's round-off-sensitive J (at
-    1e-3 the differences themselves are noise: measured cosine 0.65 for a
-    cut warm start).  Measured: cosine 0.991 for window 2, 0.994 for 1
-    (cut), 0.066 for 3 and -0.05 without a cut (entries ~1e25); at N = 2
-    window 2 gives -0.26, so the check holds for this loop, not for every
-    one.  88 s on one core, most of it the reverse-mode compilation."""
-    assert _replica_fd_cosine(2, 30, 5, 4, 1e-2) >= 0.9
+    start, averaged over 16 replicas, points along the finite-difference
+    gradient of the replica-averaged J (docs/scenario.md, "Sensitivity"; 30
+    steps, N = 5): cosine >= 0.9.  h = 1e-2 smooths the loop's
+    round-off-sensitive J (at 1e-3 the differences themselves are noise).
+    A single replica's windowed gradient is one draw: its log mu entry
+    scatters by 100x with the rounding of the program, so 4 replicas gave
+    cosines of 0.745 and 0.979 under two XLA:CPU thread settings; 16 gave
+    0.969 and 0.991, 32 gave 0.989 (measured).  Most of its time is the
+    reverse-mode compilation."""
+    assert _replica_fd_cosine(2, 30, 5, 16, 1e-2) >= 0.9
 
 
 def test_estimate_window_cuts_the_warm_start_gradient():

@@ -275,7 +275,10 @@ def loop_advance(static: LoopStatic, run: RunParams, s: LoopState, n_steps: int)
     """Advance ``n_steps`` (static) control steps; logs stacked on axis 0."""
     step = lambda c, _: loop_step(static, run, c)  # noqa: E731
     if static.differentiable:
-        step = jax.checkpoint(step)
+        # Rematerialised in the backward pass, except the MPC's solution: the
+        # implicit VJP needs only the solution, and solving again would
+        # repeat the step's costliest part.
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(implicit.SOLUTION_NAME))
     return jax.lax.scan(step, s, None, length=n_steps)
 
 

@@ -56,10 +56,15 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxsf.config import MPCConfig
 from jaxsf.mpc import barrier, ocp as ocp_mod, riccati, solver, tasks
 from jaxsf.mpc.ocp import OCPData, OCPStatic
+
+
+# The name of :func:`solve`'s (solution, status, stats) for checkpoint policies.
+SOLUTION_NAME = "jaxsf_mpc_solution"
 
 
 def _scaled_cost(st: OCPStatic, c, data: OCPData, U, X):
@@ -163,6 +168,8 @@ def solve(st: OCPStatic, cfg: MPCConfig, data: OCPData, warm: solver.Solution):
     """
     sg = jax.lax.stop_gradient
     sol, status, stats = solver.solve(st, cfg, sg(data), sg(warm))
-    sol = sg(sol)
+    # Named, so that a rematerialised step (jaxsf.loop.closed_loop) keeps the
+    # solution from the forward pass rather than solving again.
+    sol, status, stats = checkpoint_name(sg((sol, status, stats)), SOLUTION_NAME)
     U, X = _attach(st, cfg, data, sol)
     return sol._replace(U=U, X=X), status, stats
