@@ -379,24 +379,36 @@ def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
     return Lengths(tau, a_p, a_d, dz)
 
 
-def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
+def line_search(pb: Problem, s: IPState, nt: Newton, a_p, E_full=None):
     """Armijo backtracking on phi_mu from the step length a_p ():
-    (alpha (), halvings () int).  A problem that is done evaluates no trial."""
+    (alpha (), halvings () int).  A problem that is done evaluates no trial.
+    ``E_full``: the task errors (N, 5) at the full step a_p, already at hand
+    (:func:`jaxsf.mpc.solver`'s sequential line search), or None."""
     st, data, c, sol = pb.st, pb.data, pb.c, s.sol
     mu = sol.mu
     phi0 = merit(data, c, sol.U, sol.X, s.E, mu, pb.bnds)
     dphi = jnp.sum(nt.r * nt.dU) + jnp.sum(nt.q * nt.dX)
 
-    def trial(a):
+    def trial(a, E=None):
         Ut, Xt = sol.U + a * nt.dU, sol.X + a * nt.dX
-        return merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), mu, pb.bnds)
+        return merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt) if E is None else E, mu, pb.bnds)
 
     # Near the solution the predicted decrease is below the rounding of phi
     # (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise, so
     # allow an increase at the level of machine precision (as IPOPT).
     slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
-    return backtrack(trial, a_p, phi0, dphi, slack, pb.cfg.max_ls, pb.cfg.ls_batch,
-                     s.done | (s.it >= pb.cfg.max_iter))
+    skip = s.done | (s.it >= pb.cfg.max_iter)
+    cfg = pb.cfg
+    if E_full is None:
+        return backtrack(trial, a_p, phi0, dphi, slack, cfg.max_ls, cfg.ls_batch, skip)
+    # The full step's trial from E_full; the halvings only where it fails
+    # (a power-of-two scale: a_p / 2 * 2^-k is a_p 2^-(k+1) exactly).
+    ok = trial(a_p, E_full) <= phi0 + _ARMIJO * a_p * dphi + slack
+    if cfg.max_ls == 1:
+        return jnp.where(ok, a_p, 0.5 * a_p), jnp.where(ok, 0, 1)
+    return jax.lax.cond(ok | skip, lambda: (a_p, jnp.where(ok, 0, cfg.max_ls)),
+                        lambda: (lambda ak: (ak[0], ak[1] + 1))(
+                            backtrack(trial, 0.5 * a_p, phi0, dphi, slack, cfg.max_ls - 1, 1, skip)))
 
 
 def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):
