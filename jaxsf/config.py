@@ -175,17 +175,12 @@ class MPCConfig:
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
-    # sequential backtracking, the least work (a CPU's choice); a GPU pays
+    # sequential backtracking, the least work (a CPU's choice): its trials
+    # evaluate the task derivatives, so the accepted one's serve the next
+    # iteration (jaxsf.mpc.barrier.line_search_derivatives); a GPU pays
     # per kernel and per loop trip, so the CLI's GPU default is 4
     # (sims.common.ls_batch).  max_ls is one pass with no loop.
     ls_batch: int = 1
-    # With sequential backtracking (ls_batch 1), the full step's Armijo trial
-    # evaluates the task derivatives, not the errors alone, and where it is
-    # accepted (most iterations) the next iteration reuses them (speed only:
-    # the same bits).  Unbatched it saves 10-14 % of a solve on a CPU;
-    # under vmap both branches of that choice run, so batched callers
-    # (jaxsf.tuning) turn it off.
-    reuse_full_step: bool = True
 
     def __post_init__(self):
         validate.int_in("horizon", self.horizon, 1, 10000)
@@ -198,7 +193,6 @@ class MPCConfig:
         validate.int_in("max_iter", self.max_iter, 1, 100000)
         validate.int_in("max_ls", self.max_ls, 1, 60)
         validate.int_in("ls_batch", self.ls_batch, 1, self.max_ls)
-        validate.boolean("reuse_full_step", self.reuse_full_step)
         validate.positive("mu_init", self.mu_init, upper=1e3)
         validate.positive("mu_cold", self.mu_cold, upper=1e3)
 

@@ -32,7 +32,6 @@ estimator's mu live there; ``cfg.task`` stays Table I, the evaluation weights).
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -141,18 +140,10 @@ def _over_devices(fn, in_specs, out_specs):
 _P = jax.sharding.PartitionSpec
 
 
-def _for_vmap(static: sim.LoopStatic) -> sim.LoopStatic:
-    """``static`` for a vmapped batch: MPCConfig.reuse_full_step off (under
-    vmap its choice runs both branches)."""
-    cfg = static.cfg
-    return static._replace(cfg=cfg.replace(mpc=dataclasses.replace(cfg.mpc, reuse_full_step=False)))
-
-
 def batch_costs_fn(static: sim.LoopStatic, n_steps: int) -> Callable:
     """jit((theta, runs) -> (J (B,), J_follow (B,))) of the batch of runs
     (B split over the devices, :func:`_over_devices`)."""
     start = static.cfg.sim.follow_step
-    static = _for_vmap(static)
 
     def local(theta, runs):
         def one(r):
@@ -167,7 +158,7 @@ def batch_value_and_grad_fn(static: sim.LoopStatic, n_steps: int, start: int = 0
     of the cost from step ``start`` (B runs split over the devices,
     :func:`_over_devices`; each device differentiates its share's sum).
     ``static`` is made differentiable here."""
-    static = _for_vmap(static._replace(differentiable=True))
+    static = static._replace(differentiable=True)
 
     def local(theta, runs):
         def total(th):

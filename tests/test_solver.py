@@ -443,16 +443,15 @@ def test_safe_input_limits(q, qd, u0, fb, status):
             assert np.all(np.abs(u[ok] - u0[ok]) <= 1e-9)
 
 
-@pytest.mark.parametrize("change", [dict(ls_batch=3), dict(ls_batch=CFG.mpc.max_ls), dict(reuse_full_step=False)],
-                         ids=["ls_batch_3", "ls_batch_max_ls", "no_reuse_full_step"])
-def test_speed_settings_change_nothing_but_speed(small, change):
-    """MPCConfig.ls_batch only evaluates the Armijo trials side by side, and
-    reuse_full_step only where the full step's derivatives come from (with
-    ls_batch 1, the default, they are reused; with the others evaluated
-    again): the batch of loop states, random and pushed starts, and the
+@pytest.mark.parametrize("width", [3, CFG.mpc.max_ls])
+def test_ls_batch_changes_nothing_but_speed(small, width):
+    """MPCConfig.ls_batch only evaluates the Armijo trials side by side (and
+    where the derivatives come from: the sequential search of the default
+    ls_batch 1 evaluates them in its trials, the others after the search):
+    the batch of loop states, random and pushed starts, and the
     rough-surface OCPs of tests/stalled.py (which backtrack: checked), solve
     to the same bits, iteration and backtrack counts included."""
-    cfg = dataclasses.replace(CFG.mpc, **change)
+    cfg = dataclasses.replace(CFG.mpc, ls_batch=width)
     for kind in KINDS:
         inst, s = small[kind]
         sol, status, stats = batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"])

@@ -379,36 +379,61 @@ def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
     return Lengths(tau, a_p, a_d, dz)
 
 
-def line_search(pb: Problem, s: IPState, nt: Newton, a_p, E_full=None):
+def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
     """Armijo backtracking on phi_mu from the step length a_p ():
-    (alpha (), halvings () int).  A problem that is done evaluates no trial.
-    ``E_full``: the task errors (N, 5) at the full step a_p, already at hand
-    (:func:`jaxsf.mpc.solver`'s sequential line search), or None."""
+    (alpha (), halvings () int).  A problem that is done evaluates no trial."""
     st, data, c, sol = pb.st, pb.data, pb.c, s.sol
-    mu = sol.mu
-    phi0 = merit(data, c, sol.U, sol.X, s.E, mu, pb.bnds)
-    dphi = jnp.sum(nt.r * nt.dU) + jnp.sum(nt.q * nt.dX)
+    phi0, dphi, slack = _armijo_terms(pb, s, nt)
 
-    def trial(a, E=None):
+    def trial(a):
         Ut, Xt = sol.U + a * nt.dU, sol.X + a * nt.dX
-        return merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt) if E is None else E, mu, pb.bnds)
+        return merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), sol.mu, pb.bnds)
 
+    return backtrack(trial, a_p, phi0, dphi, slack, pb.cfg.max_ls, pb.cfg.ls_batch,
+                     s.done | (s.it >= pb.cfg.max_iter))
+
+
+def _armijo_terms(pb: Problem, s: IPState, nt: Newton):
+    """(phi_mu at the iterate, its directional derivative along the step,
+    the rounding slack of the Armijo test), all ()."""
+    sol = s.sol
+    phi0 = merit(pb.data, pb.c, sol.U, sol.X, s.E, sol.mu, pb.bnds)
+    dphi = jnp.sum(nt.r * nt.dU) + jnp.sum(nt.q * nt.dX)
     # Near the solution the predicted decrease is below the rounding of phi
     # (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise, so
     # allow an increase at the level of machine precision (as IPOPT).
     slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
+    return phi0, dphi, slack
+
+
+def line_search_derivatives(pb: Problem, s: IPState, nt: Newton, a_p):
+    """:func:`line_search` (sequential trials) whose trials evaluate the
+    whole derivatives, so that the accepted point's are at hand: (alpha (),
+    halvings () int, (U, X) the accepted point, (E, J, S) there).
+
+    The same steps to the bit: the trials a_p 2^-k, k = 0..max_ls - 1, in
+    turn, the first that satisfies Armijo accepted, else a_p 2^-max_ls
+    (evaluated as the last trial).  The full step is accepted in most
+    iterations, so this costs one evaluation of the derivatives and one
+    copy of them in the program, where the plain search evaluates the task
+    errors and then the derivatives again at the same point.  A problem
+    that is done evaluates no trial (and returns its own derivatives)."""
+    data, c, sol, max_ls = pb.data, pb.c, s.sol, pb.cfg.max_ls
+    phi0, dphi, slack = _armijo_terms(pb, s, nt)
+    scale = jnp.asarray([0.5 ** k for k in range(max_ls + 1)])
+
+    def body(ls):
+        k, _, _, _, _ = ls
+        a = a_p * scale[k]
+        U, X = sol.U + a * nt.dU, sol.X + a * nt.dX
+        E, J, S = derivatives(pb, X)
+        ok = (merit(data, c, U, X, E, sol.mu, pb.bnds) <= phi0 + _ARMIJO * a * dphi + slack) | (k >= max_ls)
+        return k + jnp.where(ok, 0, 1), ok, (U, X), (E, J, S), a
+
     skip = s.done | (s.it >= pb.cfg.max_iter)
-    cfg = pb.cfg
-    if E_full is None:
-        return backtrack(trial, a_p, phi0, dphi, slack, cfg.max_ls, cfg.ls_batch, skip)
-    # The full step's trial from E_full; the halvings only where it fails
-    # (a power-of-two scale: a_p / 2 * 2^-k is a_p 2^-(k+1) exactly).
-    ok = trial(a_p, E_full) <= phi0 + _ARMIJO * a_p * dphi + slack
-    if cfg.max_ls == 1:
-        return jnp.where(ok, a_p, 0.5 * a_p), jnp.where(ok, 0, 1)
-    return jax.lax.cond(ok | skip, lambda: (a_p, jnp.where(ok, 0, cfg.max_ls)),
-                        lambda: (lambda ak: (ak[0], ak[1] + 1))(
-                            backtrack(trial, 0.5 * a_p, phi0, dphi, slack, cfg.max_ls - 1, 1, skip)))
+    k, _, UX, EJS, alpha = jax.lax.while_loop(lambda ls: ~ls[1], body,
+                                              (jnp.asarray(0), skip, (sol.U, sol.X), (s.E, s.J, s.S), a_p * scale[max_ls]))
+    return alpha, jnp.where(skip, max_ls, k), UX, EJS
 
 
 def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):

@@ -206,21 +206,14 @@ def _iteration(pb: Problem, s: IPState) -> IPState:
         nt = barrier.newton_step(pb, s)
     with jax.named_scope("sf_ip_line_search"):
         ln = barrier.step_lengths(pb, s.sol, nt)
-    if pb.cfg.ls_batch == 1 and pb.cfg.reuse_full_step:
-        # The full step is accepted far more often than not, so its trial
-        # takes the whole derivatives, which the next iteration then reuses
-        # instead of evaluating the kinematics at the same point again
-        # (MPCConfig.reuse_full_step).
-        X_full = s.sol.X + ln.a_p * nt.dX
-        with jax.named_scope("sf_ip_derivatives"):
-            full = barrier.derivatives(pb, X_full)
+    if pb.cfg.ls_batch == 1:
+        # Sequential trials evaluate the derivatives, and the accepted one's
+        # are the next iteration's (barrier.line_search_derivatives).
         with jax.named_scope("sf_ip_line_search"):
-            alpha, nbt = barrier.line_search(pb, s, nt, ln.a_p, E_full=full[0])
+            alpha, nbt, (U, X), (E, J, S) = barrier.line_search_derivatives(pb, s, nt, ln.a_p)
         with jax.named_scope("sf_ip_update"):
             new, blocked = barrier.take_step(pb, s.sol, nt, ln, alpha)
-            new = new._replace(X=jnp.where(nbt == 0, X_full, new.X))
-        with jax.named_scope("sf_ip_derivatives"):
-            E, J, S = jax.lax.cond(nbt == 0, lambda: full, lambda: barrier.derivatives(pb, new.X))
+            new = new._replace(U=U, X=X)
     else:
         with jax.named_scope("sf_ip_line_search"):
             alpha, nbt = barrier.line_search(pb, s, nt, ln.a_p)

@@ -126,8 +126,6 @@ def plan(sweep: SweepConfig, cfg: ExperimentConfig, vmap: bool, plant: str = "do
     skip = set(exclude)
     keys = [k for k in all_keys(sweep) if k not in skip]
     cfg = program_config(cfg)
-    if vmap:  # under vmap reuse_full_step's choice would run both branches
-        cfg = cfg.replace(mpc=dataclasses.replace(cfg.mpc, reuse_full_step=False))
     if len(sweep.models) > 1:
         kind, kcfg = models_mod.MIXED, cfg
     else:

@@ -63,7 +63,7 @@ def atomic_write_json(path: str, obj) -> None:
 # MPCConfig fields that change the speed and not one bit of a result (tests/
 # test_solver.py checks it): left out of the fingerprint, so a sweep resumed
 # with another setting recomputes nothing.
-_SPEED_ONLY = ("ls_batch", "reuse_full_step")
+_SPEED_ONLY = ("ls_batch",)
 
 
 def config_fingerprint(cfg: ExperimentConfig, plant: str, extra: str = "") -> str:
