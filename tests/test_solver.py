@@ -445,12 +445,10 @@ def test_safe_input_limits(q, qd, u0, fb, status):
 
 @pytest.mark.parametrize("width", [3, CFG.mpc.max_ls])
 def test_ls_batch_changes_nothing_but_speed(small, width):
-    """MPCConfig.ls_batch only evaluates the Armijo trials side by side (and
-    where the derivatives come from: the sequential search of the default
-    ls_batch 1 evaluates them in its trials, the others after the search):
-    the batch of loop states, random and pushed starts, and the
-    rough-surface OCPs of tests/stalled.py (which backtrack: checked), solve
-    to the same bits, iteration and backtrack counts included."""
+    """MPCConfig.ls_batch changes only how the Armijo trials run (side by
+    side; with 1 they evaluate the derivatives too): loop states, random and
+    pushed starts and the stalled OCPs of tests/stalled.py (which backtrack:
+    checked) solve to the same bits, iteration and backtrack counts included."""
     cfg = dataclasses.replace(CFG.mpc, ls_batch=width)
     for kind in KINDS:
         inst, s = small[kind]
