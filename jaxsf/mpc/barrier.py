@@ -66,6 +66,17 @@ _ARMIJO = 1e-4
 # bounds the barrier did not anticipate; see jaxsf.mpc.solver's docstring.
 _BLOCKED = 0.05
 _MU_RAISE = 10.0
+# Fraction to boundary tau = max(0.99, 1 - mu) as IPOPT, but at most
+# 1 - 1e-6: with tau = 1 - mu at mu ~ 1e-10 one step may move a slack from
+# 1e-1 to 1e-11, onto a bound its multiplier does not know of; the
+# multiplier safeguard then lifts that multiplier far above the cost
+# gradient, and the next iterations spend themselves undoing the step.
+_TAU_MAX = 1.0 - 1e-6
+# A step fits when no input moves by more than _FIT times its box width: a
+# saturated input swinging from one bound to the other moves by just under
+# one width, legitimately, so the threshold keeps away from it (round-off
+# there would decide between a Newton and a corrected step).
+_FIT = 1.5
 # Inertia correction (IPOPT's delta_w rule, Wachter & Biegler 2006, Alg. IC):
 # the first correction, its floor, its growth (the first time, later) and
 # its decrease from the last one; at most _DELTA_TRIES corrected solves.
@@ -298,7 +309,7 @@ class Newton(NamedTuple):
 class Lengths(NamedTuple):
     """Step lengths by the fraction-to-boundary rule, and the multiplier steps."""
 
-    tau: jnp.ndarray  # () fraction to boundary, max(0.99, 1 - mu)
+    tau: jnp.ndarray  # () fraction to boundary, min(_TAU_MAX, max(0.99, 1 - mu))
     a_p: jnp.ndarray  # () primal step length
     a_d: jnp.ndarray  # () dual step length
     dz: tuple  # (dzl_u, dzu_u, dzl_x, dzu_x): the multipliers' Newton steps, shaped as in Solution
@@ -327,19 +338,21 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     # Gauss-Newton Hessian (always positive definite) is used.
     Q = Q_gn + 2.0 * c * s.S
     eye = m[:, :, None] * jnp.eye(Q.shape[-1])
-    width = pb.bnds[3] - pb.bnds[2]
+    width = _FIT * (pb.bnds[3] - pb.bnds[2])
 
     def solve_with(delta):
         """The step with the Hessian shifted by delta I (0.0: exact), whether it is finite and fits the input box."""
         dU, dX = qp_step(pb.cfg, pb.st.dt, Q + delta * eye, q, R + delta * m, r, n_active=pb.n_act)
         return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)), jnp.all(jnp.abs(dU) <= width)
 
-    # Where the Hessian is indefinite nearby (the last step was corrected,
-    # or this one is) it can be positive definite yet nearly singular: a
-    # step longer than the input box then follows that near-null direction,
-    # not the optimum, so delta grows until the step fits the box.
+    # A positive definite but nearly singular Hessian (the OCP is nearly
+    # flat in u: lambda = 1e-9) gives steps far longer than the input box
+    # (measured: up to ~100 widths),
+    # which follow the near-null direction, not the optimum, and which the
+    # fraction-to-boundary rule then cuts to ~1e-3 of their length: so delta
+    # grows until the step fits (_FIT), as for an indefinite Hessian.
     dU, dX, finite, fits = solve_with(0.0)
-    ok = finite & (fits | (s.delta == 0.0))
+    ok = finite & fits
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
     first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
 
@@ -361,7 +374,7 @@ def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
     """Fraction to boundary, primal and dual separately, active stages only."""
     act, sl, dU, dX = pb.act, nt.slacks, nt.dU, nt.dX
     mu = sol.mu
-    tau = jnp.maximum(0.99, 1.0 - mu)
+    tau = jnp.minimum(_TAU_MAX, jnp.maximum(0.99, 1.0 - mu))
     dUa, dXa = jnp.where(act, dU, 0.0), jnp.where(act, dX, 0.0)
     a_p = jnp.minimum(jnp.minimum(_ftb(sl.lo_u, dUa, tau), _ftb(sl.hi_u, -dUa, tau)),
                       jnp.minimum(_ftb(sl.lo_x, dXa, tau), _ftb(sl.hi_x, -dXa, tau)))

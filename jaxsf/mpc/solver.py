@@ -10,18 +10,20 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
 * each iteration solves the barrier QP subproblem
       min  1/2 d^T (H + Sigma) d + grad phi_mu^T d   s.t. linearised dynamics,
   with H the Hessian 2 c (J^T W J + sum_i w_i e_i Hess e_i) of the
-  least-squares cost (c = obj_scale * dt), where the reduced Hessian is
-  not positive definite regularised by delta I as IPOPT's inertia
-  correction chooses delta (and grown further while the step is longer
-  than the input box, near-singular steps being as useless as indefinite
-  ones), with the Gauss-Newton part 2 c J^T W J as the last resort, and
+  least-squares cost (c = obj_scale * dt), regularised by delta I where
+  the reduced Hessian is not positive definite or the step is longer than
+  1.5 input boxes (a nearly singular Hessian's step is as useless as an
+  indefinite one's), delta chosen as IPOPT's inertia correction chooses
+  it, with the Gauss-Newton part 2 c J^T W J as the last resort, and
   Sigma = z_L/s_L + z_U/s_U the primal-dual barrier Hessian, by a Riccati
   recursion over the stages (:mod:`jaxsf.mpc.riccati`: O(N) with 12 states
   and 6 inputs per stage, instead of O(N^3) dense; on a GPU as one fused
   kernel per problem, MPCConfig.kkt_solver="fused");
 * globalisation: because the iterates are dynamically feasible, the log-
   barrier function phi_mu itself is an exact merit function; the step is cut
-  by the fraction-to-boundary rule and then by Armijo backtracking on
+  by the fraction-to-boundary rule (IPOPT's tau = max(0.99, 1 - mu), at
+  most 1 - 1e-6, so that no slack falls by more than 1e6 in one step) and
+  then by Armijo backtracking on
   phi_mu.  The step is a descent direction of phi_mu (positive definite
   reduced Hessian), so the line search is well defined;
 * the barrier parameter follows IPOPT's monotone (Fiacco-McCormick) rule
