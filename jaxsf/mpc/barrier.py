@@ -272,9 +272,7 @@ def backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
         b, _, _ = ls
         ks = b + offsets
         a = a_p * scale[ks]
-        # width 1 calls the trial unbatched: the same program as the plain
-        # loop, whose round-off the single-run tests pin down.
-        phi = trial(a[0])[None] if width == 1 else jax.vmap(trial)(a)
+        phi = jax.vmap(trial)(a)
         ok = (phi <= phi0 + _ARMIJO * a * dphi + slack) & (ks < max_ls)
         found = jnp.any(ok)
         return b + width, jnp.where(found, b + jnp.argmax(ok), max_ls), found
@@ -347,10 +345,10 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
 
     # A positive definite but nearly singular Hessian (the OCP is nearly
     # flat in u: lambda = 1e-9) gives steps far longer than the input box
-    # (measured: up to ~100 widths),
-    # which follow the near-null direction, not the optimum, and which the
-    # fraction-to-boundary rule then cuts to ~1e-3 of their length: so delta
-    # grows until the step fits (_FIT), as for an indefinite Hessian.
+    # (measured: up to ~100 widths), which follow the near-null direction,
+    # not the optimum, and which the fraction-to-boundary rule then cuts to
+    # ~1e-3 of their length: so delta grows until the step fits (_FIT), as
+    # for an indefinite Hessian.
     dU, dX, finite, fits = solve_with(0.0)
     ok = finite & fits
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
@@ -394,7 +392,9 @@ def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
 
 def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
     """Armijo backtracking on phi_mu from the step length a_p ():
-    (alpha (), halvings () int).  A problem that is done evaluates no trial."""
+    (alpha (), halvings () int), MPCConfig.ls_batch >= 2 trials side by side
+    (sequential trials are :func:`line_search_derivatives`).  A problem that
+    is done evaluates no trial."""
     st, data, c, sol = pb.st, pb.data, pb.c, s.sol
     phi0, dphi, slack = _armijo_terms(pb, s, nt)
 
