@@ -1,30 +1,27 @@
 """The JAX interior-point SQP (jaxsf.mpc.solver) against IPOPT, on real OCPs.
 
-Instances (horizon N = 20, solved in one jit(vmap(solve)) batch per model;
-the "full" set, 3 x 40 = 120 OCPs, is marked slow, a
-"small" set of 3 x 9 runs by default; see SETS):
+Instances (N = 20, one jit(vmap(solve)) batch per model; a "small" set of
+3 x 9 by default, the "full" 3 x 40 marked slow; see SETS):
 
-* ground truth: 20 states of the closed loop on surface 0 (the acceleration
-  limits are active on most of steps 0..190), warm-started from the loop's
-  shifted solution as the loop does; 12 random states near the start pose of
-  surfaces 1..9 with joints driven towards their velocity limit
-  (|qd| in [0.9, 0.999]) so the velocity bounds are active;
-* quadratic and RBFN: the estimator (jaxsf.sensing.estimator) run on the laser
-  scans the closed loop took, its estimate at 20 loop states; 12 random
-  states with estimates fitted on scans of surfaces 1..4 along the path;
+* ground truth: 20 states of the closed loop on surface 0 (acceleration
+  limits active on most of steps 0..190), warm-started as the loop does; 12
+  random states near the start pose of surfaces 1..9 with joints driven
+  towards their velocity limit (|qd| in [0.9, 0.999]);
+* quadratic and RBFN: the estimator run on the loop's laser scans, its
+  estimate at 20 loop states; 12 random states with estimates fitted on
+  scans of surfaces 1..4 along the path;
 * loop states with the joint velocities scaled to a largest |qd| of 0.995
   and v_ref = 2 m/s (velocity bounds active at the optimum);
 * per model some with lambda = 1e-4 (well conditioned: inputs comparable).
 
 Checked, at the scenario's tolerance (1e-9 on the 1e4-scaled objective):
 objective within 1e-6 relative of IPOPT's at tol 1e-10 or below it; KKT
-residuals, scaled as IPOPT scales them and computed by the *reference's*
-independent CasADi derivatives from the JAX primal-dual point, below 1e-9,
-and consistent with the solver's own stats; u_0 equal to IPOPT's to 1e-6 at
-lambda = 1e-4; a vmapped batch equal to one-by-one solves to 1e-10; a padded
-horizon equal to the unpadded OCP; safe_input's limits (hypothesis); the
-fallbacks (MAX_ITER, NONFINITE, INFEASIBLE_START) and the isolation of a
-poisoned problem inside a batch.  The linear algebra and the line search:
+residuals, scaled as IPOPT's, from the reference's independent CasADi
+derivatives at the JAX primal-dual point, below 1e-9 and consistent with
+the solver's stats; u_0 equal to IPOPT's to 1e-6 at lambda = 1e-4; a
+vmapped batch equal to one-by-one solves to 1e-10; a padded horizon equal
+to the unpadded OCP; safe_input's limits (hypothesis); the fallbacks and
+a poisoned problem inside a batch.  Linear algebra and line search:
 tests/test_riccati.py.
 """
 import dataclasses
@@ -63,10 +60,8 @@ TOL_OBJ = 1e-6  # relative, against IPOPT at tol 1e-10
 TOL_KKT = 1e-9  # docs/scenario.md, "Convergence"
 # What a scaled-KKT tolerance of 1e-9 buys in the objective, absolute: 10 tol
 # on the 1e4-scaled cost.  Only near-zero-cost OCPs reach it: "full" loop
-# step 126 (J = 5.6e-8) stops 1.7e-13 (GT) .. 4.8e-13 (RBFN) above IPOPT,
-# i.e. 3e-6 relative, while the same OCP solved at tol 1e-10 is 4e-10
-# relative from IPOPT and below it at 1e-11 (a tolerance effect, not another
-# local minimum).
+# step 126 (J = 5.6e-8) stops 1.7e-13 .. 4.8e-13 (3e-6 relative) above IPOPT;
+# at tol 1e-10 it is 4e-10 from IPOPT, at 1e-11 below it (not another minimum).
 OBJ_FLOOR = 10 * TOL_KKT / CFG.mpc.obj_scale
 TOL_U0 = 1e-6  # at lambda = 1e-4
 TOL_BATCH = 1e-10
@@ -445,22 +440,27 @@ def test_safe_input_limits(q, qd, u0, fb, status):
 
 @pytest.mark.parametrize("width", [3, CFG.mpc.max_ls])
 def test_ls_batch_changes_nothing_but_speed(small, width):
-    """MPCConfig.ls_batch changes only how the Armijo trials run (side by
-    side; with 1 they evaluate the derivatives too): loop states, random and
-    pushed starts and the stalled OCPs of tests/stalled.py (which backtrack:
-    checked) solve to the same bits, iteration and backtrack counts included."""
+    """MPCConfig.ls_batch changes only how the Armijo trials run.  With 1
+    the trials' merit takes the task errors of the derivatives, with more
+    those of task_errors, equal to rounding (tests/test_riccati.py has the
+    backtracking to the bit), so an Armijo test at the rounding level may go
+    either way: loop states, random and pushed starts and a stalled OCP
+    (which backtracks: checked) end in the same status and objective (1e-9
+    relative) within 2 iterations."""
     cfg = dataclasses.replace(CFG.mpc, ls_batch=width)
+
+    def same(a, b):
+        assert np.array_equal(a[1], b[1]) and np.all(np.abs(a[2].iterations - b[2].iterations) <= 2)
+        np.testing.assert_allclose(np.asarray(a[2].objective), np.asarray(b[2].objective), rtol=1e-9)
+
     for kind in KINDS:
         inst, s = small[kind]
-        sol, status, stats = batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"])
-        for a, b in zip(jax.tree.leaves((sol, status, stats)), jax.tree.leaves((s["sol"], s["status"], s["stats"]))):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        same(batch_solve(kind, cfg=cfg)(inst["data"], inst["warm"]), (s["sol"], s["status"], s["stats"]))
     backtracks = 0
     for _, kind, horizon, (data, warm) in [c for c in stalled_ocps() if c[0] == "ground_truth_N30_s8_k558"]:
         one = [jax.jit(lambda d, w, c=c: solver.solve(_st(kind, horizon), c, d, w))(data, warm) for c in (CFG.mpc, cfg)]
         backtracks += int(one[0][2].backtracks)
-        for a, b in zip(jax.tree.leaves(one[0]), jax.tree.leaves(one[1])):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        same(one[1], one[0])
     assert backtracks > 0
 
 

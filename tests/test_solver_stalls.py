@@ -1,11 +1,11 @@
 """OCPs of the rough-surface sweep where the interior-point SQP used to stop
 at its iteration limit, solved again and compared with IPOPT.
 
-tests/data/stalled_ocps.npz holds eight OCPs (state, surface or estimate,
+tests/data/stalled_ocps.npz holds nine OCPs (state, surface or estimate,
 warm start) recorded from the closed loop of ``python -m sims.sweep
 --amplitude 0.10`` at the steps whose solves took all ``max_iter`` = 60
 iterations: ground truth at N = 20 (surfaces 1 and 9), N = 30 (surface 8,
-three steps) and N = 50 (surface 8), the quadratic model at N = 50
+three steps) and N = 50 (surfaces 3 and 8), the quadratic model at N = 50
 (surface 8) and the RBFN at N = 30 (surface 6).  At these states the exact
 Hessian is indefinite near the optimum and one input sits against its
 bound with a vanishing multiplier, the two cases the solver's inertia
@@ -15,7 +15,10 @@ input box (the case for growing the correction until the step fits the
 box); at surface 9's, with that growth alone, a step was blocked where
 E_0 was already 1e-5 of the start's, and mu then rose ten-fold per
 iteration to mu_cold (the case for the fraction to boundary's 1 - 1e-6
-cap).
+cap).  At surface 3's, mu went from 3e-8, where the exact Hessian is
+positive definite, to 1e-10, where it is not, in one step, and the inputs
+of the nearly flat redundant direction then bounced between their bounds
+(the case for mu's linear decrease, only after uncorrected steps).
 Each is solved from its recorded warm start as the loop solves it,
 and must converge (scaled KKT error below tol, within max_iter) to IPOPT's
 objective (tol 1e-10, the same warm start) within 1e-6 relative.

@@ -50,9 +50,8 @@ class Solution(NamedTuple):
 # IPOPT's constants (Wachter & Biegler 2006).
 _KAPPA_EPS = 10.0
 _KAPPA_MU = 0.2
-_THETA_MU = 1.5
 _S_MAX = 100.0
-# Multipliers are kept within [mu / (kappa_lo s), kappa_sigma mu / s].
+# Multipliers are kept within [mu / (kappa_lo s), kappa_sigma mu / s];
 # IPOPT uses 1e10 for both.  From below that lets a multiplier vanish while
 # its slack collapses (an input pressed against a weakly active bound): the
 # primal-dual Hessian z / s then badly underestimates the barrier's
@@ -62,15 +61,14 @@ _S_MAX = 100.0
 _KAPPA_SIGMA = 1e10
 _KAPPA_LO = 1e4
 _ARMIJO = 1e-4
-# Blocked steps (primal step length below _BLOCKED): the iterate runs into
-# bounds the barrier did not anticipate; see jaxsf.mpc.solver's docstring.
+# Blocked steps (primal step below _BLOCKED): see jaxsf.mpc.solver's docstring.
 _BLOCKED = 0.05
 _MU_RAISE = 10.0
 # Fraction to boundary tau = max(0.99, 1 - mu) as IPOPT, but at most
 # 1 - 1e-6: with tau = 1 - mu at mu ~ 1e-10 one step may move a slack from
-# 1e-1 to 1e-11, onto a bound its multiplier does not know of; the
-# multiplier safeguard then lifts that multiplier far above the cost
-# gradient, and the next iterations spend themselves undoing the step.
+# 1e-1 to 1e-11, onto a bound its multiplier does not know of; the safeguard
+# then lifts that multiplier far above the cost gradient, and the next
+# iterations undo the step.
 _TAU_MAX = 1.0 - 1e-6
 # A step fits when no input moves by more than _FIT times its box width: a
 # saturated input swinging from one bound to the other moves by just under
@@ -396,7 +394,9 @@ def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
     (sequential trials are :func:`line_search_derivatives`).  A problem that
     is done evaluates no trial."""
     st, data, c, sol = pb.st, pb.data, pb.c, s.sol
-    phi0, dphi, slack = _armijo_terms(pb, s, nt)
+    # phi_mu at the iterate from the trials' function: s.E (of the derivatives)
+    # rounds differently, and near the solution that alone can fail all trials.
+    phi0, dphi, slack = _armijo_terms(pb, s, nt, ocp_mod.stage_errors(st, data, sol.X))
 
     def trial(a):
         Ut, Xt = sol.U + a * nt.dU, sol.X + a * nt.dX
@@ -406,11 +406,11 @@ def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
                      s.done | (s.it >= pb.cfg.max_iter))
 
 
-def _armijo_terms(pb: Problem, s: IPState, nt: Newton):
-    """(phi_mu at the iterate, its directional derivative along the step,
-    the rounding slack of the Armijo test), all ()."""
+def _armijo_terms(pb: Problem, s: IPState, nt: Newton, E=None):
+    """(phi_mu at the iterate with task errors E (None: s.E), its directional
+    derivative along the step, the rounding slack of the Armijo test), all ()."""
     sol = s.sol
-    phi0 = merit(pb.data, pb.c, sol.U, sol.X, s.E, sol.mu, pb.bnds)
+    phi0 = merit(pb.data, pb.c, sol.U, sol.X, s.E if E is None else E, sol.mu, pb.bnds)
     dphi = jnp.sum(nt.r * nt.dU) + jnp.sum(nt.q * nt.dX)
     # Near the solution the predicted decrease is below the rounding of phi
     # (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise, so
@@ -474,18 +474,27 @@ def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):
     return new, blocked
 
 
-def update_mu(pb: Problem, new: Solution, parts: KKTParts, mu_prev, blocked) -> Solution:
+def update_mu(pb: Problem, new: Solution, parts: KKTParts, mu_prev, blocked, corrected) -> Solution:
     """The barrier parameter after an iteration (``parts`` of ``new``).
 
-    IPOPT's monotone rule mu <- max(tol/10, min(kappa_mu mu, mu^theta_mu))
-    while E_mu <= kappa_eps mu, at most twice per iteration (IPOPT's inner
-    loop).  A blocked step also means mu is too small for where the iterate
-    is (a warm start far from the new optimum): then mu is raised to at
-    least min(mu_cold, 10 mu_prev), mu_prev the value the step was taken at.
+    IPOPT's monotone rule with a linear decrease, mu <- max(tol/10,
+    kappa_mu mu), while E_mu <= kappa_eps mu, at most twice per iteration
+    (IPOPT's inner loop), and only after a step with no inertia correction
+    (``corrected`` (): one for an indefinite Hessian or a step that did not
+    fit the box) or once mu <= tol.  So mu falls no faster than the barrier
+    keeps the problem convex: on rough surfaces the exact Hessian is
+    positive definite at the barrier solution of mu ~ 3e-8 and not at
+    1e-10, and IPOPT's mu^1.5 went from one to the other in one step, after
+    which the inputs of the nearly flat redundant direction bounced between
+    their bounds for tens of iterations.  A blocked step means mu is too
+    small for where the iterate is (a warm start far from the new optimum):
+    then mu rises to at least min(mu_cold, 10 mu_prev), mu_prev the value
+    the step was taken at.
     """
     for _ in range(2):
         e_mu, _ = kkt_error(parts, new.mu)
-        mu_dec = jnp.maximum(pb.cfg.tol / 10.0, jnp.minimum(_KAPPA_MU * new.mu, new.mu ** _THETA_MU))
-        new = new._replace(mu=jnp.where(e_mu <= _KAPPA_EPS * new.mu, mu_dec, new.mu))
+        solved = (e_mu <= _KAPPA_EPS * new.mu) & (~corrected | (new.mu <= pb.cfg.tol))
+        mu_dec = jnp.maximum(pb.cfg.tol / 10.0, _KAPPA_MU * new.mu)
+        new = new._replace(mu=jnp.where(solved, mu_dec, new.mu))
     raised = jnp.maximum(new.mu, jnp.minimum(pb.cfg.mu_cold, _MU_RAISE * mu_prev))
     return new._replace(mu=jnp.where(blocked, raised, new.mu))

@@ -27,8 +27,11 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   phi_mu.  The step is a descent direction of phi_mu (positive definite
   reduced Hessian), so the line search is well defined;
 * the barrier parameter follows IPOPT's monotone (Fiacco-McCormick) rule
-  mu <- max(tol/10, min(kappa_mu mu, mu^theta_mu)) once the barrier
-  subproblem is solved to kappa_eps mu; a warm start begins at
+  with a linear decrease, mu <- max(tol/10, kappa_mu mu), once the barrier
+  subproblem is solved to kappa_eps mu by a step that took no inertia
+  correction (or mu <= tol), so that mu falls no faster than the barrier
+  keeps the problem convex (:func:`jaxsf.mpc.barrier.update_mu`); a warm
+  start begins at
   ``mu_init`` (1e-9, close to where the previous solve ended), a cold one
   at ``mu_cold``;
 * blocked steps: with lambda = 1e-9 the inputs are nearly free, so where the
@@ -225,7 +228,7 @@ def _iteration(pb: Problem, s: IPState) -> IPState:
             E, J, S = barrier.derivatives(pb, new.X)
     with jax.named_scope("sf_ip_update"):
         parts = barrier.kkt_parts(pb.st.dt, pb.data, pb.c, new, E, J, pb.bnds)
-        new = barrier.update_mu(pb, new, parts, s.sol.mu, blocked)
+        new = barrier.update_mu(pb, new, parts, s.sol.mu, blocked, nt.delta > 0)
         kkt, comp = barrier.kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(new.U)) & jnp.all(jnp.isfinite(E)) & jnp.all(jnp.isfinite(J))
                   & jnp.isfinite(kkt))
