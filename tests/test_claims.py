@@ -235,7 +235,9 @@ def test_replica_records_and_step_times(logged_sweep):
 def test_a_replica_starts_from_q0_plus_its_offset():
     """loop_init with q0_offset d: the start joint angles are those without
     it plus d (to the rounding of the sum, 1 ulp of q), at rest; d_r is
-    the scenario's draw and replica 0 has none."""
+    the scenario's draw and replica 0 has none, starting where
+    tasks.start_state does (equal to rounding: the IK compiled inside
+    loop_init and alone fuses differently on some CPUs, 1-2 ulp)."""
     cfg = jaxsf.default_config()
     sp, fr = make_bspline(2, cfg.surface), surface_frame(cfg.surface)
     d = replica_offset(2, 3)
@@ -248,7 +250,7 @@ def test_a_replica_starts_from_q0_plus_its_offset():
     np.testing.assert_allclose(np.asarray(s.x[:6] - s0.x[:6]), d, rtol=0, atol=1e-15)
     assert np.all(np.abs(d) > 1e-12) and not np.asarray(s.x[6:]).any()
     x0, _ = jax.jit(lambda: tasks.start_state(sp, fr, cfg))()
-    np.testing.assert_array_equal(np.asarray(s0.x), np.asarray(x0))
+    np.testing.assert_allclose(np.asarray(s0.x), np.asarray(x0), rtol=0, atol=1e-14)
 
 
 def test_markdown_table_has_one_row_per_claim_and_the_horizon_lists():
