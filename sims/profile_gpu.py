@@ -19,8 +19,10 @@ Parts (several may be given; each prints lines tagged with its name):
   the wall time, not the kernel times.  The same events summed by pipeline
   stage (:func:`aggregate_scopes`): the ``jax.named_scope("sf_...")`` labels
   of jaxsf.loop.closed_loop's loop step (sensor, estimate, mpc, plant) and, inside
-  the interior-point iteration of jaxsf.mpc.solver.solve, ip_qp (QP data and
-  step), ip_line_search, ip_derivatives, ip_update; per stage its time, its
+  the interior-point iteration of jaxsf.mpc.solver.solve, ip_qp (QP data),
+  ip_riccati (the QP's factorisation and solve, every inertia-correction
+  try), ip_derivatives (task errors, Jacobians and curvature, also those
+  of the line search's trials), ip_line_search, ip_update; per stage its time, its
   events and events per iteration (launches are what a GPU step pays for);
   leaf events only, so a CPU trace's control-flow thunks are not counted
   twice.  ``--run-by-run`` profiles the CPU sweep's run-by-run form (its trace

@@ -132,6 +132,6 @@ def test_trace_part_prints_every_stage_of_the_run_by_run_program(tmp_path, capsy
     out = capsys.readouterr().out
     scopes = {line.split()[2] for line in out.splitlines() if line.startswith("trace scope")}
     assert {"sf_sensor", "sf_estimate", "sf_mpc", "sf_plant", "sf_ip_qp", "sf_ip_line_search",
-            "sf_ip_derivatives", "sf_ip_update"} <= scopes
+            "sf_ip_riccati", "sf_ip_derivatives", "sf_ip_update"} <= scopes
     assert "iterations (all runs)" in out
 

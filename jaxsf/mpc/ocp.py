@@ -108,11 +108,13 @@ def stage_derivatives(st: OCPStatic, data: OCPData, X, curvature: bool = True):
     """e(x_k) (N, 5), de/dx (N, 5, 12) and, with ``curvature``, the residual
     curvature S_k = sum_i m_k w_i e_i Hess e_i(x_k) (N, 12, 12) (None without),
     the second-order part of the Hessian of the stage cost / 2 (zero on
-    padding stages, mask m_k = 0)."""
+    padding stages, mask m_k = 0).  Profiles label it sf_ip_derivatives
+    (sims.profile_gpu), wherever the solver calls it."""
     def f(x, mk):
         return tasks.task_derivatives(x, mk * data.task.weights, st.kind, data.surf, data.frame, data.task,
                                       st.robot, st.tool, curvature=curvature)
-    return jax.vmap(f)(X, data.mask)
+    with jax.named_scope("sf_ip_derivatives"):
+        return jax.vmap(f)(X, data.mask)
 
 
 def objective(st: OCPStatic, data: OCPData, U, X=None):

@@ -128,13 +128,15 @@ def qp_step(cfg: MPCConfig, dt: float, Q, q, R, r, n_active=None):
     ``n_active``: None or the () number of active stages of a padded
     problem (padding as :func:`jaxsf.mpc.barrier.newton_step` builds it:
     Q = 0, q = 0, R = 1, r = 0); only the fused kernel uses it, to skip the
-    padding's backward sweep (same result).
+    padding's backward sweep (same result).  Profiles label it sf_ip_riccati
+    (sims.profile_gpu).
     """
-    if cfg.kkt_solver == "fused":
-        from jaxsf.mpc.fused import riccati_solve_fused
+    with jax.named_scope("sf_ip_riccati"):
+        if cfg.kkt_solver == "fused":
+            from jaxsf.mpc.fused import riccati_solve_fused
 
-        return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
-    return riccati_solve(dt, Q, q, R, r)
+            return riccati_solve_fused(dt, Q, q, R, r, num_warps=cfg.num_warps, n_active=n_active)
+        return riccati_solve(dt, Q, q, R, r)
 
 
 def reduced_gradient(dt: float, gu, gx):

@@ -224,8 +224,7 @@ def _iteration(pb: Problem, s: IPState) -> IPState:
             alpha, nbt = barrier.line_search(pb, s, nt, ln.a_p)
         with jax.named_scope("sf_ip_update"):
             new, blocked = barrier.take_step(pb, s.sol, nt, ln, alpha)
-        with jax.named_scope("sf_ip_derivatives"):
-            E, J, S = barrier.derivatives(pb, new.X)
+        E, J, S = barrier.derivatives(pb, new.X)  # labelled sf_ip_derivatives (ocp.stage_derivatives)
     with jax.named_scope("sf_ip_update"):
         parts = barrier.kkt_parts(pb.st.dt, pb.data, pb.c, new, E, J, pb.bnds)
         new = barrier.update_mu(pb, new, parts, s.sol.mu, blocked, nt.delta > 0)
