@@ -177,7 +177,7 @@ class MPCConfig:
     # k = 0..max_ls - 1, that satisfies Armijo, else a_p 2^-max_ls).  1 is
     # sequential backtracking, the least work (a CPU's choice): its trials
     # evaluate the task derivatives, so the accepted one's serve the next
-    # iteration (jaxsf.mpc.barrier.line_search_derivatives); a GPU pays
+    # iteration (jaxsf.mpc.linesearch.line_search_derivatives); a GPU pays
     # per kernel and per loop trip, so the CLI's GPU default is 4
     # (sims.common.ls_batch).  max_ls is one pass with no loop.
     ls_batch: int = 1

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as hst
 
 from jaxsf.config import ExperimentConfig
-from jaxsf.mpc import barrier, riccati
+from jaxsf.mpc import linesearch, riccati
 from tests import kkt_oracles
 
 CFG = ExperimentConfig()
@@ -32,7 +32,7 @@ def _sequential_backtrack(phi, a_p, phi0, dphi, slack, max_ls):
 @given(max_ls=hst.integers(1, 14), width=hst.integers(1, 14), k_ok=hst.integers(0, 20),
        a_p=hst.floats(1e-6, 1.0), skip=hst.booleans(), noise=hst.booleans())
 def test_blocked_backtracking_takes_the_sequential_step(max_ls, width, k_ok, a_p, skip, noise):
-    """barrier.backtrack with any block width picks the same (alpha, k) as
+    """linesearch.backtrack with any block width picks the same (alpha, k) as
     the sequential loop, exactly (alpha = a_p 2^-k), on merit functions whose
     first acceptable trial is k_ok (beyond max_ls: none), with or without
     NaN/inf trials before it; a skipped problem gets k = max_ls."""
@@ -42,7 +42,7 @@ def test_blocked_backtracking_takes_the_sequential_step(max_ls, width, k_ok, a_p
     def phi(a):  # accept exactly from trial k_ok on (a <= a_p 2^-k_ok)
         return jnp.where(a <= a_p * 0.5 ** k_ok, -1.0, bad)
 
-    got_a, got_k = jax.jit(lambda a: barrier.backtrack(phi, a, 0.0, -1e-300, 0.0, max_ls, width, jnp.asarray(skip)))(
+    got_a, got_k = jax.jit(lambda a: linesearch.backtrack(phi, a, 0.0, -1e-300, 0.0, max_ls, width, jnp.asarray(skip)))(
         a_p)
     want_a, want_k = _sequential_backtrack(lambda a: float(phi(a)), a_p, 0.0, -1e-300, 0.0, max_ls)
     if skip:

@@ -11,7 +11,7 @@ inside the bounds):
 * steps, in the order an iteration takes them: the barrier QP's Newton step
   (:func:`newton_step`, solved by :mod:`jaxsf.mpc.riccati`), the
   fraction-to-boundary step lengths (:func:`step_lengths`), Armijo
-  backtracking (:func:`line_search`), the primal-dual update
+  backtracking (:mod:`jaxsf.mpc.linesearch`), the primal-dual update
   (:func:`take_step`) and the barrier-parameter rule (:func:`update_mu`).
 
 Padding stages (mask 0) carry no cost, no bounds and no multipliers: their
@@ -60,7 +60,6 @@ _S_MAX = 100.0
 # that become active must be free to grow, so that side stays IPOPT's.
 _KAPPA_SIGMA = 1e10
 _KAPPA_LO = 1e4
-_ARMIJO = 1e-4
 # Blocked steps (primal step below _BLOCKED): see jaxsf.mpc.solver's docstring.
 _BLOCKED = 0.05
 _MU_RAISE = 10.0
@@ -245,47 +244,6 @@ def _ftb(s, ds, tau):
     return jnp.min(_ftb_each(s, ds, tau))
 
 
-def backtrack(trial, a_p, phi0, dphi, slack, max_ls: int, width: int, skip):
-    """Armijo backtracking on the merit function: (alpha, k).
-
-    alpha = a_p 2^-k for the first k in 0..max_ls - 1 with
-    trial(alpha) <= phi0 + 1e-4 alpha dphi + slack, else k = max_ls (the
-    step is taken anyway: the fraction-to-boundary rule keeps it interior).
-    ``trial`` maps a () step length to the () merit at the trial point;
-    a_p, phi0, dphi (the merit's directional derivative) and slack are ().
-    ``width`` (static) trials are evaluated side by side per loop iteration
-    (vmapped), so the result does not depend on it; a power-of-two scale
-    makes alpha exact; ``width == max_ls`` is one pass and no loop.
-    ``skip``: a problem whose step is discarded (it has finished and is in
-    the loop only for its batch) evaluates no trial.
-    """
-    scale = jnp.asarray([0.5 ** k for k in range(max_ls + width)])
-    offsets = jnp.arange(width)
-
-    def cond(ls):
-        b, k, found = ls
-        return ~found & (b < max_ls)
-
-    def body(ls):
-        b, _, _ = ls
-        ks = b + offsets
-        a = a_p * scale[ks]
-        phi = jax.vmap(trial)(a)
-        ok = (phi <= phi0 + _ARMIJO * a * dphi + slack) & (ks < max_ls)
-        found = jnp.any(ok)
-        return b + width, jnp.where(found, b + jnp.argmax(ok), max_ls), found
-
-    if width >= max_ls:
-        # One pass holds every trial: no loop, so on a GPU no loop-condition
-        # round trip to the host (a skipped problem's trials are discarded).
-        _, k, _ = body((jnp.asarray(0), jnp.asarray(max_ls), skip))
-        k = jnp.where(skip, max_ls, k)
-    else:
-        # k stays max_ls unless a trial is accepted (a skipped problem runs none).
-        _, k, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), jnp.asarray(max_ls), skip))
-    return a_p * scale[k], k
-
-
 # --------------------------------------------------------------------------
 # The steps of one iteration
 # --------------------------------------------------------------------------
@@ -299,7 +257,8 @@ class Newton(NamedTuple):
     q: jnp.ndarray  # (N, 12) the QP's state gradient
     ok: jnp.ndarray  # () bool: the step is finite
     slacks: Slacks  # at the iterate
-    delta: jnp.ndarray  # () the inertia correction the step took (0: none)
+    delta: jnp.ndarray  # () the inertia correction the step took (0: none, or the Gauss-Newton Hessian)
+    corrected: jnp.ndarray  # () bool: the Hessian was modified (delta > 0 or Gauss-Newton)
 
 
 class Lengths(NamedTuple):
@@ -337,9 +296,9 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     width = _FIT * (pb.bnds[3] - pb.bnds[2])
 
     def solve_with(delta):
-        """The step with the Hessian shifted by delta I (0.0: exact), whether it is finite and fits the input box."""
+        """The step with the Hessian shifted by delta I (0.0: exact), and whether it is finite and fits the input box."""
         dU, dX = qp_step(pb.cfg, pb.st.dt, Q + delta * eye, q, R + delta * m, r, n_active=pb.n_act)
-        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)), jnp.all(jnp.abs(dU) <= width)
+        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)) & jnp.all(jnp.abs(dU) <= width)
 
     # A positive definite but nearly singular Hessian (the OCP is nearly
     # flat in u: lambda = 1e-9) gives steps far longer than the input box
@@ -347,23 +306,22 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     # not the optimum, and which the fraction-to-boundary rule then cuts to
     # ~1e-3 of their length: so delta grows until the step fits (_FIT), as
     # for an indefinite Hessian.
-    dU, dX, finite, fits = solve_with(0.0)
-    ok = finite & fits
+    dU, dX, ok = solve_with(0.0)
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
     first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
 
     def corrected(c_):
         k, delta, _, _, _ = c_
         delta = jnp.where(k == 0, first, grow * delta)
-        dU, dX, finite, fits = solve_with(delta)
-        return k + 1, delta, dU, dX, finite & fits
+        return (k + 1, delta) + solve_with(delta)
 
     _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), corrected,
                                               (jnp.asarray(0), jnp.asarray(0.0), dU, dX, ok))
     delta = jnp.where(ok, delta, 0.0)
+    corrected_ = (delta > 0) | ~ok  # ~ok: the Gauss-Newton Hessian below
     dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: qp_step(pb.cfg, pb.st.dt, Q_gn, q, R, r, n_active=pb.n_act))
     ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
-    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta)
+    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta, corrected_)
 
 
 def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
@@ -386,67 +344,6 @@ def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
     a_d = jnp.minimum(jnp.minimum(ftb_z(sol.zl_u, dz[0]), ftb_z(sol.zu_u, dz[1])),
                       jnp.minimum(ftb_z(sol.zl_x, dz[2]), ftb_z(sol.zu_x, dz[3])))
     return Lengths(tau, a_p, a_d, dz)
-
-
-def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
-    """Armijo backtracking on phi_mu from the step length a_p ():
-    (alpha (), halvings () int), MPCConfig.ls_batch >= 2 trials side by side
-    (sequential trials are :func:`line_search_derivatives`).  A problem that
-    is done evaluates no trial."""
-    st, data, c, sol = pb.st, pb.data, pb.c, s.sol
-    # phi_mu at the iterate from the trials' function: s.E (of the derivatives)
-    # rounds differently, and near the solution that alone can fail all trials.
-    phi0, dphi, slack = _armijo_terms(pb, s, nt, ocp_mod.stage_errors(st, data, sol.X))
-
-    def trial(a):
-        Ut, Xt = sol.U + a * nt.dU, sol.X + a * nt.dX
-        return merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), sol.mu, pb.bnds)
-
-    return backtrack(trial, a_p, phi0, dphi, slack, pb.cfg.max_ls, pb.cfg.ls_batch,
-                     s.done | (s.it >= pb.cfg.max_iter))
-
-
-def _armijo_terms(pb: Problem, s: IPState, nt: Newton, E=None):
-    """(phi_mu at the iterate with task errors E (None: s.E), its directional
-    derivative along the step, the rounding slack of the Armijo test), all ()."""
-    sol = s.sol
-    phi0 = merit(pb.data, pb.c, sol.U, sol.X, s.E if E is None else E, sol.mu, pb.bnds)
-    dphi = jnp.sum(nt.r * nt.dU) + jnp.sum(nt.q * nt.dX)
-    # Near the solution the predicted decrease is below the rounding of phi
-    # (cost ~ 1e1 scaled, decrease ~ 1e-14): then Armijo compares noise, so
-    # allow an increase at the level of machine precision (as IPOPT).
-    slack = 10.0 * jnp.finfo(jnp.float64).eps * jnp.abs(phi0)
-    return phi0, dphi, slack
-
-
-def line_search_derivatives(pb: Problem, s: IPState, nt: Newton, a_p):
-    """:func:`line_search` (sequential trials) whose trials evaluate the
-    whole derivatives, so that the accepted point's are at hand: (alpha (),
-    halvings () int, (U, X) the accepted point, (E, J, S) there).
-
-    The same steps to the bit: the trials a_p 2^-k, k = 0..max_ls - 1, in
-    turn, the first that satisfies Armijo accepted, else a_p 2^-max_ls
-    (evaluated as the last trial).  The full step is accepted in most
-    iterations, so this costs one evaluation of the derivatives and one
-    copy of them in the program, where the plain search evaluates the task
-    errors and then the derivatives again at the same point.  A problem
-    that is done evaluates no trial (and returns its own derivatives)."""
-    data, c, sol, max_ls = pb.data, pb.c, s.sol, pb.cfg.max_ls
-    phi0, dphi, slack = _armijo_terms(pb, s, nt)
-    scale = jnp.asarray([0.5 ** k for k in range(max_ls + 1)])
-
-    def body(ls):
-        k, _, _, _, _ = ls
-        a = a_p * scale[k]
-        U, X = sol.U + a * nt.dU, sol.X + a * nt.dX
-        E, J, S = derivatives(pb, X)
-        ok = (merit(data, c, U, X, E, sol.mu, pb.bnds) <= phi0 + _ARMIJO * a * dphi + slack) | (k >= max_ls)
-        return k + jnp.where(ok, 0, 1), ok, (U, X), (E, J, S), a
-
-    skip = s.done | (s.it >= pb.cfg.max_iter)
-    k, _, UX, EJS, alpha = jax.lax.while_loop(lambda ls: ~ls[1], body,
-                                              (jnp.asarray(0), skip, (sol.U, sol.X), (s.E, s.J, s.S), a_p * scale[max_ls]))
-    return alpha, jnp.where(skip, max_ls, k), UX, EJS
 
 
 def take_step(pb: Problem, sol: Solution, nt: Newton, ln: Lengths, alpha):

@@ -64,7 +64,7 @@ import jax.numpy as jnp
 
 from jaxsf import runtime
 from jaxsf.config import MPCConfig
-from jaxsf.mpc import barrier, ocp as ocp_mod
+from jaxsf.mpc import barrier, linesearch, ocp as ocp_mod
 from jaxsf.mpc.barrier import IPState, Problem, Solution
 from jaxsf.mpc.ocp import NU, NX, OCPData, OCPStatic
 
@@ -213,21 +213,21 @@ def _iteration(pb: Problem, s: IPState) -> IPState:
         ln = barrier.step_lengths(pb, s.sol, nt)
     if pb.cfg.ls_batch == 1:
         # Sequential trials evaluate the derivatives, and the accepted one's
-        # are the next iteration's (barrier.line_search_derivatives).
+        # are the next iteration's (linesearch.line_search_derivatives).
         with jax.named_scope("sf_ip_line_search"):
-            alpha, nbt, (U, X), (E, J, S) = barrier.line_search_derivatives(pb, s, nt, ln.a_p)
+            alpha, nbt, (U, X), (E, J, S) = linesearch.line_search_derivatives(pb, s, nt, ln.a_p)
         with jax.named_scope("sf_ip_update"):
             new, blocked = barrier.take_step(pb, s.sol, nt, ln, alpha)
             new = new._replace(U=U, X=X)
     else:
         with jax.named_scope("sf_ip_line_search"):
-            alpha, nbt = barrier.line_search(pb, s, nt, ln.a_p)
+            alpha, nbt = linesearch.line_search(pb, s, nt, ln.a_p)
         with jax.named_scope("sf_ip_update"):
             new, blocked = barrier.take_step(pb, s.sol, nt, ln, alpha)
         E, J, S = barrier.derivatives(pb, new.X)  # labelled sf_ip_derivatives (ocp.stage_derivatives)
     with jax.named_scope("sf_ip_update"):
         parts = barrier.kkt_parts(pb.st.dt, pb.data, pb.c, new, E, J, pb.bnds)
-        new = barrier.update_mu(pb, new, parts, s.sol.mu, blocked, nt.delta > 0)
+        new = barrier.update_mu(pb, new, parts, s.sol.mu, blocked, nt.corrected)
         kkt, comp = barrier.kkt_error(parts, 0.0)
         finite = (jnp.all(jnp.isfinite(new.U)) & jnp.all(jnp.isfinite(E)) & jnp.all(jnp.isfinite(J))
                   & jnp.isfinite(kkt))
