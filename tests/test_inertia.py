@@ -12,8 +12,6 @@ import numpy as np
 from jaxsf.mpc import barrier, ocp
 from tests.stalled import CFG, stalled_ocps
 
-CASES = stalled_ocps()
-
 
 def _state(pb, warm):
     """An IPState at the warm start (what newton_step reads: sol, E, J, S, delta)."""
@@ -28,7 +26,7 @@ def test_gauss_newton_fallback_counts_as_corrected(monkeypatch):
     taken with delta 0; it must still count as corrected.  The QP solves of
     the exact and the shifted Hessians are made to fail (non-finite), the
     third traced solve (the fallback's) is the real one."""
-    tag, kind, horizon, (data, warm) = CASES[0]
+    _, kind, horizon, (data, warm) = stalled_ocps()[0]
     st = ocp.OCPStatic(kind, horizon, CFG.mpc.dt, CFG.robot, CFG.tool)
     pb = barrier.problem(st, CFG.mpc, data)
     s = _state(pb, warm)
