@@ -310,18 +310,18 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
     first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
 
-    def corrected(c_):
+    def next_try(c_):
         k, delta, _, _, _ = c_
         delta = jnp.where(k == 0, first, grow * delta)
         return (k + 1, delta) + solve_with(delta)
 
-    _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), corrected,
+    _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), next_try,
                                               (jnp.asarray(0), jnp.asarray(0.0), dU, dX, ok))
     delta = jnp.where(ok, delta, 0.0)
-    corrected_ = (delta > 0) | ~ok  # ~ok: the Gauss-Newton Hessian below
+    corrected = (delta > 0) | ~ok  # ~ok: the Gauss-Newton Hessian below
     dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: qp_step(pb.cfg, pb.st.dt, Q_gn, q, R, r, n_active=pb.n_act))
     ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
-    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta, corrected_)
+    return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta, corrected)
 
 
 def step_lengths(pb: Problem, sol: Solution, nt: Newton) -> Lengths:
