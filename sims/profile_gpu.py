@@ -8,6 +8,11 @@ Parts (several may be given; each prints lines tagged with its name):
   sweep's batch (B = 270 problems, N = 50): its largest relative difference
   from ``riccati_solve`` and its median time per Triton warp count (1, 2, 4,
   8), then padded against ragged (``n_active``) on the sweep's horizon mix.
+* ``tasks``: the fused task-derivative kernel (jaxsf.mpc.fused_tasks) on
+  the sweep's batch (B = 270 problems of all three models, N = 50): its
+  largest difference from XLA's ``stage_derivatives`` relative to each
+  output's largest entry, and both median times, per block size and warp
+  count, for the errors alone and for the whole derivatives.
 * ``loop``: one padded program per model (vmapped, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
@@ -44,7 +49,7 @@ import numpy as np
 
 from sims.common import KKT_CHOICES, kkt_solver
 
-PARTS = ("fused", "loop", "trace")
+PARTS = ("fused", "tasks", "loop", "trace")
 
 
 def read_trace(path: str) -> list:
@@ -241,6 +246,83 @@ def fused(batch: int = 270, N: int = 50):
         print(f"fused ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
 
 
+def _tree_stack(items):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _task_batch(batch: int, N: int):
+    """A batch of mixed-model OCP data (a third of each model, surfaces with
+    structure) and states near the start pose, (data, X (batch, N, 12))."""
+    import jax.numpy as jnp
+
+    from jaxsf import config
+    from jaxsf.mpc import ocp, tasks
+    from jaxsf.surface import models, spline
+
+    cfg = config.default_config()
+    rng = np.random.default_rng(0)
+    frame = spline.surface_frame(cfg.surface)
+    x0, _ = tasks.start_state(spline.make_bspline(0, cfg.surface), frame, cfg)
+    X = np.concatenate([np.asarray(x0[:6]) + rng.uniform(-0.1, 0.1, (batch, N, 6)),
+                        rng.uniform(-1.0, 1.0, (batch, N, 6))], axis=-1)
+    p = np.asarray(frame.to_surface_point(jnp.asarray(X[0, 0, :3])))  # near the surface point under the tool
+    surfs = []
+    for b in range(batch):
+        m = models.mixed_params(b % 3, spline.make_bspline(b % 10, cfg.surface), cfg.estimator.n_rbf)
+        m = m._replace(quadratic=models.QuadraticParams(jnp.asarray(rng.uniform(-0.5, 0.5, 6))),
+                       rbfn=models.RBFNParams(jnp.asarray(rng.uniform(-0.05, 0.05, 5)),
+                                              jnp.asarray(rng.uniform(3.0, 10.0, 5)),
+                                              jnp.asarray(p[:2] + rng.uniform(-0.1, 0.1, (5, 2)))))
+        surfs.append(m)
+    surf = _tree_stack(surfs)
+    data = ocp.OCPData(jnp.asarray(X[:, 0]), surf, _tree_stack([frame] * batch),
+                       _tree_stack([tasks.task_params(cfg.task)] * batch), jnp.ones((batch, N)))
+    return cfg, data, jnp.asarray(X)
+
+
+def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2, 4)):
+    """The fused task-derivative kernel against XLA's stage_derivatives on
+    the sweep's batch: largest difference relative to each output's largest
+    entry, and median times, per block size and warp count."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsf.mpc import ocp
+    from jaxsf.mpc.fused_tasks import stage_derivatives_fused
+
+    cfg, data, X = _task_batch(batch, N)
+    st = ocp.OCPStatic("mixed", N, cfg.sim.dt, cfg.robot, cfg.tool)
+    for outputs in ("e", "ejs"):
+        def xla(d, x, outputs=outputs):
+            if outputs == "e":
+                return (ocp.stage_errors(st, d, x),)
+            return ocp.stage_derivatives(st, d, x)
+
+        fx = jax.jit(jax.vmap(xla))
+        ref = fx(data, X)
+        line = f"tasks {outputs} B={batch} N={N}: XLA {_median_ms(fx, data, X):.3f} ms;"
+        for block in blocks:
+            for w in warps:
+                def fz(d, x, block=block, w=w, outputs=outputs):
+                    out = stage_derivatives_fused("mixed", d.surf, d.frame, d.task, d.mask, x, cfg.robot, cfg.tool,
+                                                  outputs=outputs, block=block, num_warps=w)
+                    return (out,) if outputs == "e" else out
+
+                f = jax.jit(jax.vmap(fz))
+                try:
+                    got = f(data, X)
+                    err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
+                    line += f" block {block} warps {w} {_median_ms(f, data, X):.3f} ms (rel diff {err:.1e});"
+                except Exception as exc:  # a Triton lowering failure is a result here, not a crash
+                    line += f" block {block} warps {w} failed: {type(exc).__name__}: {str(exc)[:400]};"
+                    print(line, flush=True)
+                    return
+        print(line, flush=True)
+
+
 def _group_program(model: str, mpc: Dict, chunk: int, steps: int, vmap: bool = True, seeds=None):
     from jaxsf import config
     from jaxsf import sweep as sw
@@ -345,6 +427,8 @@ def main(argv=None):
     for part in args.parts:
         if part == "fused":
             fused()
+        elif part == "tasks":
+            tasks_kernel()
         elif part == "loop":
             loop(args.models, mpc, vmap=not args.run_by_run, seeds=args.seeds)
         else:

@@ -135,3 +135,17 @@ def test_trace_part_prints_every_stage_of_the_run_by_run_program(tmp_path, capsy
             "sf_ip_riccati", "sf_ip_derivatives", "sf_ip_update"} <= scopes
     assert "iterations (all runs)" in out
 
+
+
+def test_tasks_part_compares_the_kernel_with_xla(capsys):
+    """The ``tasks`` part (on a small batch, the kernel in Pallas' interpreter)
+    prints the kernel's difference from XLA's stage_derivatives, to rounding."""
+    import re
+
+    from sims.profile_gpu import tasks_kernel
+
+    tasks_kernel(batch=3, N=5, blocks=(8,), warps=(1,))
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("tasks ")]
+    assert [ln.split()[1] for ln in lines] == ["e", "ejs"]
+    diffs = [float(d) for ln in lines for d in re.findall(r"rel diff ([0-9.e+-]+)", ln)]
+    assert len(diffs) == 2 and max(diffs) < 1e-13
