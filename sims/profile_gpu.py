@@ -11,8 +11,9 @@ Parts (several may be given; each prints lines tagged with its name):
 * ``tasks``: the fused task-derivative kernel (jaxsf.mpc.fused_tasks) on
   the sweep's batch (B = 270 problems of all three models, N = 50): its
   largest difference from XLA's ``stage_derivatives`` relative to each
-  output's largest entry, and both median times, per block size and warp
-  count, for the errors alone and for the whole derivatives.
+  output's largest entry, both median times and both compilation times, per
+  block size and warp count, for the errors alone and for the whole
+  derivatives.
 * ``loop``: one padded program per model (vmapped, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
@@ -285,8 +286,9 @@ def _task_batch(batch: int, N: int):
 
 def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2, 4)):
     """The fused task-derivative kernel against XLA's stage_derivatives on
-    the sweep's batch: largest difference relative to each output's largest
-    entry, and median times, per block size and warp count."""
+    the sweep's batch: per output set, block size and warp count a line with
+    the compilation time, the median time and the largest difference
+    relative to each output's largest entry, XLA's beside it."""
     import jax
     import jax.numpy as jnp
 
@@ -295,15 +297,21 @@ def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2
 
     cfg, data, X = _task_batch(batch, N)
     st = ocp.OCPStatic("mixed", N, cfg.sim.dt, cfg.robot, cfg.tool)
+
+    def compiled(fn):
+        t0 = time.perf_counter()
+        c = jax.jit(jax.vmap(fn)).lower(data, X).compile()
+        return c, time.perf_counter() - t0
+
     for outputs in ("e", "ejs"):
         def xla(d, x, outputs=outputs):
             if outputs == "e":
                 return (ocp.stage_errors(st, d, x),)
             return ocp.stage_derivatives(st, d, x)
 
-        fx = jax.jit(jax.vmap(xla))
+        fx, tx = compiled(xla)
         ref = fx(data, X)
-        line = f"tasks {outputs} B={batch} N={N}: XLA {_median_ms(fx, data, X):.3f} ms;"
+        base = f"XLA {_median_ms(fx, data, X):.3f} ms, compiled in {tx:.1f} s"
         for block in blocks:
             for w in warps:
                 def fz(d, x, block=block, w=w, outputs=outputs):
@@ -311,16 +319,16 @@ def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2
                                                   outputs=outputs, block=block, num_warps=w)
                     return (out,) if outputs == "e" else out
 
-                f = jax.jit(jax.vmap(fz))
+                head = f"tasks {outputs} B={batch} N={N} block {block} warps {w}:"
                 try:
+                    f, tc = compiled(fz)
                     got = f(data, X)
                     err = max(float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(ref, got))
-                    line += f" block {block} warps {w} {_median_ms(f, data, X):.3f} ms (rel diff {err:.1e});"
+                    print(f"{head} {_median_ms(f, data, X):.3f} ms, compiled in {tc:.1f} s (rel diff {err:.1e});"
+                          f" {base}", flush=True)
                 except Exception as exc:  # a Triton lowering failure is a result here, not a crash
-                    line += f" block {block} warps {w} failed: {type(exc).__name__}: {str(exc)[:400]};"
-                    print(line, flush=True)
+                    print(f"{head} failed: {type(exc).__name__}: {str(exc)[:400]}", flush=True)
                     return
-        print(line, flush=True)
 
 
 def _group_program(model: str, mpc: Dict, chunk: int, steps: int, vmap: bool = True, seeds=None):
