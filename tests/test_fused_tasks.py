@@ -16,7 +16,7 @@ import pytest
 from jaxsf.mpc import ocp
 from jaxsf.mpc.fused_tasks import stage_derivatives_fused
 from jaxsf.surface import models
-from tests.test_task_derivatives import FRAMES, KINDS, ROBOT, SPLINE, TASK, TOOL, _states, _surface
+from tests.test_task_derivatives import FRAMES, KINDS, ROBOT, SPLINE, TASK, TOOL, states, surface
 
 N = 37  # three blocks of 16, the last partly outside the horizon
 BLOCK = 16
@@ -26,7 +26,7 @@ MASK = jnp.asarray((np.arange(N) < 30).astype(np.float64))
 def _mixed(index, frame):
     """MixedParams of KINDS[index] whose every slot holds a surface with structure."""
     m = models.mixed_params(index, SPLINE, 5)
-    return m._replace(quadratic=_surface("quadratic", frame), rbfn=_surface("rbfn", frame))
+    return m._replace(quadratic=surface("quadratic", frame), rbfn=surface("rbfn", frame))
 
 
 CASES = [(k, f, None) for k in KINDS for f in FRAMES] + [("mixed", "rotated", i) for i in range(3)]
@@ -34,8 +34,8 @@ CASES = [(k, f, None) for k in KINDS for f in FRAMES] + [("mixed", "rotated", i)
 
 def _case(kind, fname, index):
     frame = FRAMES[fname]
-    surf = _surface(kind, frame) if index is None else _mixed(models.KINDS.index(KINDS[index]), frame)
-    X = jnp.asarray(_states(n=N, seed=2))
+    surf = surface(kind, frame) if index is None else _mixed(models.KINDS.index(KINDS[index]), frame)
+    X = jnp.asarray(states(n=N, seed=2))
     return frame, surf, X
 
 
@@ -73,16 +73,17 @@ def test_kernel_equals_stage_derivatives(kind, fname, index):
 
 
 def _same(u, v):
-    # The interpreter compiles each block shape on its own, and XLA:CPU may
-    # contract a different multiply-add: equal to the last bit or two.
-    np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=0, atol=1e-15 * max(1.0, float(jnp.max(jnp.abs(v)))))
+    # The interpreter compiles each block shape on its own, and XLA:CPU
+    # vectorises and contracts multiply-adds by shape: equal to a few ulps
+    # of the largest entry (measured: up to 6 for J).
+    np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=0, atol=1e-14 * max(1.0, float(jnp.max(jnp.abs(v)))))
 
 
 def test_block_sizes_and_vmap_agree():
     """The stage block is speed only; under vmap the batch joins the grid."""
     frame = FRAMES["identity"]
     surfs = [_mixed(i, frame) for i in range(3)]
-    Xs = [jnp.asarray(_states(n=N, seed=s)) for s in range(3)]
+    Xs = [jnp.asarray(states(n=N, seed=s)) for s in range(3)]
     one = [_fused("mixed", s, frame, x, block=64) for s, x in zip(surfs, Xs)]
     for a, b in zip(one, [_fused("mixed", s, frame, x, block=8) for s, x in zip(surfs, Xs)]):
         for u, v in zip(a, b):

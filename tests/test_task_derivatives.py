@@ -37,7 +37,7 @@ def _start_q():
     return np.asarray(x0[:6])
 
 
-def _surface(kind, frame):
+def surface(kind, frame):
     """Surface parameters of ``kind`` with structure (curvature, several
     Gaussians) where the task origin is, in ``frame``'s coordinates."""
     if kind == "ground_truth":
@@ -51,7 +51,7 @@ def _surface(kind, frame):
                              jnp.asarray(c))
 
 
-def _states(n=4, seed=0):
+def states(n=4, seed=0):
     rng = np.random.default_rng(seed)
     q = _start_q() + rng.uniform(-0.1, 0.1, size=(n, 6))
     qd = rng.uniform(-1.0, 1.0, size=(n, 6))
@@ -65,7 +65,7 @@ CASES = [(k, f) for k in KINDS for f in FRAMES]
 def case(request):
     kind, fname = request.param
     frame = FRAMES[fname]
-    surf = _surface(kind, frame)
+    surf = surface(kind, frame)
     wm = jnp.asarray(CFG.task.weights)
 
     def err(x):
@@ -81,7 +81,7 @@ def case(request):
 
 
 def test_errors_and_jacobian_equal_ad(case):
-    for x in _states():
+    for x in states():
         x = jnp.asarray(x)
         e, J, _ = case["new"](x)
         np.testing.assert_allclose(np.asarray(e), np.asarray(case["err"](x)), rtol=0, atol=1e-14)
@@ -89,7 +89,7 @@ def test_errors_and_jacobian_equal_ad(case):
 
 
 def test_curvature_equals_ad_hessian(case):
-    for x in _states():
+    for x in states():
         x = jnp.asarray(x)
         e, _, S = case["new"](x)
         S_ref = np.asarray(case["ref_S"](x, case["wm"] * e))
@@ -102,7 +102,7 @@ def test_curvature_equals_ad_hessian(case):
 def test_curvature_central_differences(case):
     # S = d/dx (we^T de/dx) with we fixed: central differences of the Jacobian.
     h = 1e-6
-    for x in _states(n=2, seed=1):
+    for x in states(n=2, seed=1):
         x = jnp.asarray(x)
         e, _, S = case["new"](x)
         we = case["wm"] * e
@@ -115,10 +115,10 @@ def test_curvature_central_differences(case):
 
 
 def test_no_curvature_variant_and_zero_weights(case):
-    x = jnp.asarray(_states(n=1)[0])
+    x = jnp.asarray(states(n=1)[0])
     e, J, S = case["new"](x)
     kind = case["kind"]
-    surf, frame = _surface(kind, FRAMES["identity"]), FRAMES["identity"]
+    surf, frame = surface(kind, FRAMES["identity"]), FRAMES["identity"]
     e2, J2, S2 = tasks.task_derivatives(x, case["wm"], kind, surf, frame, TASK, ROBOT, TOOL, curvature=False)
     assert S2 is None
     e3, J3, _ = tasks.task_derivatives(x, case["wm"], kind, surf, frame, TASK, ROBOT, TOOL)
@@ -131,7 +131,7 @@ def test_no_curvature_variant_and_zero_weights(case):
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_height_jet(kind):
-    surf = _surface(kind, FRAMES["identity"])
+    surf = surface(kind, FRAMES["identity"])
     f = lambda xy: models.height(kind, surf, xy[0], xy[1])  # noqa: E731
     jet = jax.jit(lambda x, y: models.height_jet(kind, surf, x, y))
     rng = np.random.default_rng(2)

@@ -10,26 +10,33 @@ microseconds per kernel whatever its size.  The stages are independent, so
 here a Triton program takes a block of stages, one stage per lane, and
 writes out every quantity as a scalar per stage: the joint axes, the point
 and direction derivatives of :mod:`jaxsf.robot.kinematics`, the surface jet
-and the chain rule of ``task_derivatives`` are straight-line elementwise
-code on (block,) vectors, with nothing to reduce across lanes.  Under
-``vmap`` the batch joins the stage blocks in the kernel's grid, so the
-derivatives of a whole batch are one launch.
+and the chain rule of ``task_derivatives`` are elementwise code on (block,)
+vectors, with nothing to reduce across lanes.  Under ``vmap`` the batch
+joins the stage blocks in the kernel's grid, so the derivatives of a whole
+batch are one launch.
+
+A program's size is what its compilation costs, once per call site in
+every compiled program of a sweep, so the per-joint work is bounded loops:
+over the six DH links, the six joints, the 36 joint pairs (and the joint
+of the third derivative inside), the RBF network's Gaussians and the
+spline's coefficient columns.  What a later loop reads of an earlier one
+(per joint: the axes, dp/dq_j, dr/dq_j, dn/dq_j, dv/dq_j, ...) goes through
+a scratch output, one column per scalar.  Unrolled, the whole derivatives
+of the mixed model are about 5,000 floating-point operations in one
+straight-line program; with the loops about 760.
 
 The arithmetic is that of ``task_derivatives`` (same formulas, written per
 component), so the results agree with it to rounding; the surface jets
 (:func:`jaxsf.surface.models.height_jet`, nested AD there) are written out
-in closed form per model.  Only the upper triangle of the symmetric Hessian
-blocks is computed and mirrored.
+in closed form per model.  Every term of the symmetric Hessian block is
+written in the sorted joint pair, so it is symmetric to the bit.
 
 Off a GPU the kernel runs in Pallas' interpreter (plain JAX ops), which is
 how the CPU tests check it against ``task_derivatives``.
 
-The solver does not call it.  On the sweep's batch the errors alone
-(``outputs="e"``) take a third of XLA's time, but the whole derivatives
-are one straight-line Triton program of about 5,700 operations, and the
-compilation of the three or four such calls in each of the sweep's
-programs more than doubles a cold GPU sweep (docs/benchmarks.md;
-``python -m sims.profile_gpu tasks`` measures the kernel against XLA).
+The solver does not call it; ``python -m sims.profile_gpu tasks`` measures
+it against XLA (compilation and run time), docs/benchmarks.md has the
+figures.
 """
 from __future__ import annotations
 
@@ -48,9 +55,7 @@ N_TASKS = 5
 BLOCK = 32  # stages per Triton program (a power of two)
 
 
-# --------------------------------------------------------------------------
-# Per-component algebra on (block,) vectors: a 3-vector is a tuple of three
-# --------------------------------------------------------------------------
+# Per-component algebra on (block,) vectors: a 3-vector is a tuple of three.
 
 def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
@@ -70,13 +75,7 @@ def _rt_mul(Rf, v):
     return tuple(Rf[0][m] * v[0] + Rf[1][m] * v[1] + Rf[2][m] * v[2] for m in range(3))
 
 
-def _sorted(*idx):
-    return tuple(sorted(idx))
-
-
-# --------------------------------------------------------------------------
-# Surface jets: s, g (2), H (2, 2), T (2, 2, 2) as tuples of vectors
-# --------------------------------------------------------------------------
+# Surface jets: s, g (2), H (2, 2), T (2, 2, 2) as tuples of vectors.
 
 def _jet_quadratic(th, x, y):
     t0, t1, t2, t3, t4, t5 = th
@@ -88,23 +87,24 @@ def _jet_quadratic(th, x, y):
     return s, g, H, T
 
 
-def _jet_rbfn(a, eps, cx, cy, x, y):
-    """Sum of a_i exp(-k_i r_i^2), k_i = eps_i^2, and its derivatives."""
-    s = g0 = g1 = h00 = h01 = h11 = t000 = t001 = t011 = t111 = 0.0
-    for ai, ei, cxi, cyi in zip(a, eps, cx, cy):
+def _jet_rbfn(gauss, n: int, x, y):
+    """Sum of a_i exp(-k_i r_i^2), k_i = eps_i^2, and its derivatives; one
+    bounded loop over the n Gaussians, ``gauss(i)`` giving (a_i, eps_i,
+    cx_i, cy_i) of a traced i."""
+    def one(i, acc):
+        s, g0, g1, h00, h01, h11, t000, t001, t011, t111 = acc
+        ai, ei, cxi, cyi = gauss(i)
         k = ei * ei
         dx, dy = x - cxi, y - cyi
         phi = ai * jnp.exp(-k * (dx * dx + dy * dy))
         ux, uy = -2.0 * k * dx, -2.0 * k * dy  # d log phi / dx, dy
-        s = s + phi
-        g0, g1 = g0 + ux * phi, g1 + uy * phi
-        h00 = h00 + (ux * ux - 2.0 * k) * phi
-        h01 = h01 + ux * uy * phi
-        h11 = h11 + (uy * uy - 2.0 * k) * phi
-        t000 = t000 + (ux * ux - 6.0 * k) * ux * phi
-        t001 = t001 + (ux * ux - 2.0 * k) * uy * phi
-        t011 = t011 + (uy * uy - 2.0 * k) * ux * phi
-        t111 = t111 + (uy * uy - 6.0 * k) * uy * phi
+        return (s + phi, g0 + ux * phi, g1 + uy * phi, h00 + (ux * ux - 2.0 * k) * phi, h01 + ux * uy * phi,
+                h11 + (uy * uy - 2.0 * k) * phi, t000 + (ux * ux - 6.0 * k) * ux * phi,
+                t001 + (ux * ux - 2.0 * k) * uy * phi, t011 + (uy * uy - 2.0 * k) * ux * phi,
+                t111 + (uy * uy - 6.0 * k) * uy * phi)
+
+    s, g0, g1, h00, h01, h11, t000, t001, t011, t111 = jax.lax.fori_loop(
+        0, n, one, tuple(jnp.zeros_like(x) for _ in range(10)))
     return s, (g0, g1), ((h00, h01), (h01, h11)), (((t000, t001), (t001, t011)), ((t001, t011), (t011, t111)))
 
 
@@ -123,16 +123,19 @@ def _basis(t):
     return b0, b1, b2, b3
 
 
-def _jet_bspline(coef_cols, h, x0, y0, x, y):
-    """The bicubic B-spline's jet; ``coef_cols[j]`` is column j of the
-    coefficients, (nxp,) padded with zeros; x, y (block,)."""
-    nxp = coef_cols[0].shape[0]
+def _jet_bspline(col, ny: int, nxp: int, h, x0, y0, x, y):
+    """The bicubic B-spline's jet; ``col(j)`` loads column j (traced) of the
+    coefficients, (nxp,) padded with zeros; x, y (block,).  One bounded loop
+    over the ny columns."""
     i = jax.lax.broadcasted_iota(jnp.int32, (x.shape[0], nxp), 1).astype(x.dtype)
     bx = _basis((x[:, None] - x0 - h * i) / h)
-    cy = [0.0] * 4  # cy[b][:, i] = sum_j C[i, j] B^(b)_j(y): (block, nxp)
-    for j, col in enumerate(coef_cols):
-        by = _basis((y - y0 - h * j) / h)
-        cy = [c + by[b][:, None] * col[None, :] for b, c in enumerate(cy)]
+
+    def column(j, cy):  # cy[b][:, i] = sum_j C[i, j] B^(b)_j(y): (block, nxp)
+        by = _basis((y - y0 - h * j.astype(x.dtype)) / h)
+        c = col(j)
+        return tuple(cy[b] + by[b][:, None] * c[None, :] for b in range(4))
+
+    cy = jax.lax.fori_loop(0, ny, column, tuple(jnp.zeros((x.shape[0], nxp), x.dtype) for _ in range(4)))
 
     def d(a_, b_):  # d^(a+b) s / dx^a dy^b
         return jnp.sum(bx[a_] * cy[b_], axis=1) / h ** (a_ + b_)
@@ -143,70 +146,86 @@ def _jet_bspline(coef_cols, h, x0, y0, x, y):
 
 
 # --------------------------------------------------------------------------
-# The stage computation
+# The stage computation: bounded loops over links, joints and joint pairs,
+# whose per-joint results go through a scratch output (one column per
+# scalar), so that the program stays small whatever it unrolls
 # --------------------------------------------------------------------------
 
-def _joint_axes(q, robot: RobotConfig, tool: ToolConfig):
-    """World joint axes z_j, points o_j (j = 0..5) and the task pose (R, p)
-    (:func:`jaxsf.robot.kinematics.joint_axes`), per component."""
-    one = jnp.ones_like(q[0])
-    zero = jnp.zeros_like(q[0])
-    R = ((one, zero, zero), (zero, one, zero), (zero, zero, one))
-    p = (zero, zero, zero)
-    z, o = [], []
-    for i in range(N_JOINTS):
-        z.append((R[0][2], R[1][2], R[2][2]))
-        o.append(p)
-        ct, st = jnp.cos(q[i]), jnp.sin(q[i])
-        ca, sa = math.cos(robot.alpha[i]), math.sin(robot.alpha[i])
+# Per-joint scratch columns: the world joint axis z_j and point o_j, then in
+# the surface frame z_j, dp/dq_j, dr_y/dq_j, dr_z/dq_j, dn/dq_j, dv/dq_j, and
+# for the curvature Jxy_j Hxy and gv x z_j.
+_ZW, _OW, _Z, _JP, _JRY, _JRZ, _DN, _JV, _JXYH, _GZ = 0, 3, 6, 9, 12, 15, 18, 21, 24, 26
+_PER_JOINT = 29
+
+
+def _kinematics(io, x, prm):
+    """The task pose (R, p) in the world and, per joint (stored), z_j, o_j
+    (:func:`jaxsf.robot.kinematics.joint_axes`), by a bounded loop over the
+    six DH links; then per joint, in the surface frame, z_j, dp/dq_j,
+    dr_y/dq_j, dr_z/dq_j (stored) and v = sum_j qd_j dp/dq_j.  Returns
+    (p, r_y, r_z, v) in the surface frame."""
+    one, zero = jnp.ones_like(x[0]), jnp.zeros_like(x[0])
+
+    def link(i, c):
+        R, p = c
+        io.set_w(i, _ZW, (R[0][2], R[1][2], R[2][2]))
+        io.set_w(i, _OW, p)
+        a, d, ca, sa = (prm["dh"](i, k) for k in range(4))
+        ct, st = jnp.cos(io.load("X", i)), jnp.sin(io.load("X", i))
         A = ((ct, -st * ca, st * sa), (st, ct * ca, -ct * sa), (zero, sa * one, ca * one))
-        t = (robot.a[i] * ct, robot.a[i] * st, robot.d[i] * one)
+        t = (a * ct, a * st, d * one)
         p = tuple(R[r][0] * t[0] + R[r][1] * t[1] + R[r][2] * t[2] + p[r] for r in range(3))
-        R = tuple(tuple(R[r][0] * A[0][c] + R[r][1] * A[1][c] + R[r][2] * A[2][c] for c in range(3))
+        R = tuple(tuple(R[r][0] * A[0][c_] + R[r][1] * A[1][c_] + R[r][2] * A[2][c_] for c_ in range(3))
                   for r in range(3))
-    p = tuple(p[r] + tool.task_offset * R[r][2] for r in range(3))
-    return z, o, R, p
+        return R, p
 
-
-def _stage(x, wm, prm, jet, robot, tool, curvature: bool):
-    """e (5), de/dq (5 x 6), de_5/dqd (6) and, with ``curvature``, the
-    upper triangle of Hqq and C (dicts keyed by (i, j)) of
-    :func:`jaxsf.mpc.tasks.task_derivatives`, one stage per lane."""
-    q, qd = x[:6], x[6:]
+    eye = ((one, zero, zero), (zero, one, zero), (zero, zero, one))
+    Rw, pw = jax.lax.fori_loop(0, N_JOINTS, link, (eye, (zero, zero, zero)))
+    pw = tuple(pw[r] + prm["task_offset"] * Rw[r][2] for r in range(3))
     Rf, tf = prm["Rf"], prm["t"]
-    z_w, o_w, Rw, pw = _joint_axes(q, robot, tool)
-    z = [_rt_mul(Rf, zj) for zj in z_w]
-    w = [_rt_mul(Rf, tuple(pw[m] - oj[m] for m in range(3))) for oj in o_w]
     p = _rt_mul(Rf, tuple(pw[m] - tf[m] for m in range(3)))
     ry = _rt_mul(Rf, (Rw[0][1], Rw[1][1], Rw[2][1]))
     rz = _rt_mul(Rf, (Rw[0][2], Rw[1][2], Rw[2][2]))
-    J6 = range(N_JOINTS)
-    Jp = [_cross(z[j], w[j]) for j in J6]
-    L2 = {(a, b): _cross(z[a], Jp[b]) for a in J6 for b in J6 if a <= b}  # sorted pairs: D2p
-    Jry = [_cross(z[j], ry) for j in J6]
-    Jrz = [_cross(z[j], rz) for j in J6]
-    v = tuple(sum(qd[j] * Jp[j][m] for j in J6) for m in range(3))
-    Jv = [tuple(sum(qd[j] * L2[_sorted(i, j)][m] for j in J6) for m in range(3)) for i in J6]
+    io.barrier()
 
+    def joint(j, v):
+        ow = io.w(j, _OW)
+        z = _rt_mul(Rf, io.w(j, _ZW))
+        Jp = _cross(z, _rt_mul(Rf, tuple(pw[m] - ow[m] for m in range(3))))
+        io.set_w(j, _Z, z)
+        io.set_w(j, _JP, Jp)
+        io.set_w(j, _JRY, _cross(z, ry))
+        io.set_w(j, _JRZ, _cross(z, rz))
+        return _axpy(io.qd(j), Jp, v)
+
+    v = jax.lax.fori_loop(0, N_JOINTS, joint, (zero, zero, zero))
+    io.barrier()
+    return p, ry, rz, v
+
+
+def _errors(io, x, prm, jet):
+    """e (5) of one stage per lane and the quantities the derivatives reuse (dict)."""
+    p, ry, rz, v = _kinematics(io, x, prm)
     s, g, Hs, Ts = jet(p[0], p[1])
     rho = jnp.sqrt(1.0 + (g[0] * g[0] + g[1] * g[1]))
     n = (g[0] / rho, g[1] / rho, -1.0 / rho)
+    e = [s - p[2], _dot(n, rz) - 1.0, ry[0], p[0] - prm["x_ref"], _dot(ry, v) - prm["v_ref"]]
+    return e, dict(ry=ry, rz=rz, v=v, g=g, Hs=Hs, Ts=Ts, rho=rho, n=n)
+
+
+def _curvature_terms(e, wm, k):
+    """dn/dp_xy (3 x 2) and, with weights ``wm`` (None: not needed), the
+    first- and second-order coefficients of phi(y) in
+    :func:`jaxsf.mpc.tasks.task_derivatives` (we = wm e): Hxy (2 x 2) and
+    the 3-vectors gp, gry, grz, gv."""
+    g, Hs, Ts, rho, n, rz, ry, v = (k[key] for key in ("g", "Hs", "Ts", "rho", "n", "rz", "ry", "v"))
     r3 = rho * rho * rho
-    dn_dg = [[(1.0 if m == k else 0.0) / rho - g[m] * g[k] / r3 for k in range(2)] for m in range(2)]
+    dn_dg = [[(1.0 if m == l else 0.0) / rho - g[m] * g[l] / r3 for l in range(2)] for m in range(2)]
     dn_dg.append([g[0] / r3, g[1] / r3])
     Dn = [[dn_dg[m][0] * Hs[0][l] + dn_dg[m][1] * Hs[1][l] for l in range(2)] for m in range(3)]
-
-    e = [s - p[2], _dot(n, rz) - 1.0, ry[0], p[0] - prm["x_ref"], _dot(ry, v) - prm["v_ref"]]
-    dn = [tuple(Jp[j][0] * Dn[m][0] + Jp[j][1] * Dn[m][1] for m in range(3)) for j in J6]
-    de_dq = [[Jp[j][0] * g[0] + Jp[j][1] * g[1] - Jp[j][2] for j in J6],
-             [_dot(dn[j], rz) + _dot(Jrz[j], n) for j in J6],
-             [Jry[j][0] for j in J6],
-             [Jp[j][0] for j in J6],
-             [_dot(Jry[j], v) + _dot(Jv[j], ry) for j in J6]]
-    de5_dqd = [_dot(Jp[j], ry) for j in J6]
-    if not curvature:
-        return e, de_dq, de5_dqd, None, None
-
+    out = dict(Dn=Dn)
+    if wm is None:
+        return out
     we = [wm[i] * e[i] for i in range(N_TASKS)]
     r2 = (rz[0], rz[1])
     a = g[0] * r2[0] + g[1] * r2[1] - rz[2]
@@ -217,35 +236,79 @@ def _stage(x, wm, prm, jet, robot, tool, curvature: bool):
     HsG = [[Hs[m][0] * h_gg[0][l] + Hs[m][1] * h_gg[1][l] for l in range(2)] for m in range(2)]
     Hn = [[HsG[m][0] * Hs[0][l] + HsG[m][1] * Hs[1][l] + h_g[0] * Ts[0][m][l] + h_g[1] * Ts[1][m][l]
            for l in range(2)] for m in range(2)]
-    Hxy = [[we[0] * Hs[m][l] + we[1] * Hn[m][l] for l in range(2)] for m in range(2)]
     gn = [Dn[0][l] * rz[0] + Dn[1][l] * rz[1] + Dn[2][l] * rz[2] for l in range(2)]
-    gp = (we[0] * g[0] + we[1] * gn[0] + we[3], we[0] * g[1] + we[1] * gn[1], -we[0])
-    gry = (we[4] * v[0] + we[2], we[4] * v[1], we[4] * v[2])
-    grz = tuple(we[1] * nm for nm in n)
-    gv = tuple(we[4] * rm for rm in ry)
-    gz = [_cross(gv, z[a_]) for a_ in J6]
-    M = {}  # M[a, b, c] = (gv x z_a) . L2[b, c], sorted triples
+    out.update(we=we, Hxy=[[we[0] * Hs[m][l] + we[1] * Hn[m][l] for l in range(2)] for m in range(2)],
+               gp=(we[0] * g[0] + we[1] * gn[0] + we[3], we[0] * g[1] + we[1] * gn[1], -we[0]),
+               gry=(we[4] * v[0] + we[2], we[4] * v[1], we[4] * v[2]),
+               grz=tuple(we[1] * nm for nm in n), gv=tuple(we[4] * rm for rm in ry))
+    return out
 
-    def m3(i, j, k):
-        key = _sorted(i, j, k)
-        if key not in M:
-            M[key] = _dot(gz[key[0]], L2[key[1:]])
-        return M[key]
 
-    JxyH = [[Jp[j][0] * Hxy[0][l] + Jp[j][1] * Hxy[1][l] for l in range(2)] for j in J6]
-    Hqq = {}
-    for i in J6:
-        for k in J6:
-            if i > k:
-                continue
-            ik = (i, k)
-            Hqq[ik] = (_dot(L2[ik], gp) + _dot(_cross(z[i], Jry[k]), gry) + _dot(_cross(z[i], Jrz[k]), grz)
-                       + sum(m3(i, j, k) * qd[j] for j in J6)
-                       + (JxyH[i][0] * Jp[k][0] + JxyH[i][1] * Jp[k][1])
-                       + we[1] * (_dot(dn[i], Jrz[k]) + _dot(dn[k], Jrz[i]))
-                       + we[4] * (_dot(Jry[i], Jv[k]) + _dot(Jry[k], Jv[i])))
-    C = {(i, j): we[4] * (_dot(Jry[i], Jp[j]) + _dot(L2[_sorted(i, j)], ry)) for i in J6 for j in J6}
-    return e, de_dq, de5_dqd, Hqq, C
+def _joint_loop(io, k, c, curvature: bool):
+    """Per joint i (a bounded loop): dv/dq_i (a loop over j), dn/dq_i, the
+    columns i and 6 + i of de/dx (stored), and the scratch the pair loop reads."""
+    ry, rz, n, v, g = k["ry"], k["rz"], k["n"], k["v"], k["g"]
+    Dn = c["Dn"]
+
+    def joint(i, carry):
+        Jpi, Jryi, Jrzi = io.w(i, _JP), io.w(i, _JRY), io.w(i, _JRZ)
+        if curvature:
+            io.set_w(i, _GZ, _cross(c["gv"], io.w(i, _Z)))
+
+        def jv(j, acc):  # sum_j qd_j d^2 p / dq_i dq_j, the pair sorted
+            L = _cross(io.w(jnp.minimum(i, j), _Z), io.w(jnp.maximum(i, j), _JP))
+            return _axpy(io.qd(j), L, acc)
+
+        Jvi = jax.lax.fori_loop(0, N_JOINTS, jv, tuple(jnp.zeros_like(ry[0]) for _ in range(3)))
+        dni = tuple(Jpi[0] * Dn[m][0] + Jpi[1] * Dn[m][1] for m in range(3))
+        col = [Jpi[0] * g[0] + Jpi[1] * g[1] - Jpi[2], _dot(dni, rz) + _dot(Jrzi, n), Jryi[0], Jpi[0],
+               _dot(Jryi, v) + _dot(Jvi, ry)]
+        for r in range(N_TASKS):
+            io.out("J", col[r], r, i)
+            io.out("J", _dot(Jpi, ry) if r == N_TASKS - 1 else 0.0, r, N_JOINTS + i)
+        io.set_w(i, _DN, dni)
+        io.set_w(i, _JV, Jvi)
+        if curvature:
+            H = c["Hxy"]
+            io.set_w(i, _JXYH, (Jpi[0] * H[0][0] + Jpi[1] * H[1][0], Jpi[0] * H[0][1] + Jpi[1] * H[1][1]))
+        return carry
+
+    jax.lax.fori_loop(0, N_JOINTS, joint, 0)
+
+
+def _pair_loop(io, k, c):
+    """Hqq and C of :func:`jaxsf.mpc.tasks.task_derivatives` per joint pair
+    (i, k) (bounded loops), stored as the blocks of S.  Every term of Hqq is
+    written in the sorted pair (a, b), so S is symmetric to the bit."""
+    we, gp, gry, grz, ry = c["we"], c["gp"], c["gry"], c["grz"], k["ry"]
+
+    def row(i, carry):
+        def entry(kk, carry):
+            a, b = jnp.minimum(i, kk), jnp.maximum(i, kk)
+            za, Jpb, Jryb, Jrzb = io.w(a, _Z), io.w(b, _JP), io.w(b, _JRY), io.w(b, _JRZ)
+            L2 = _cross(za, Jpb)
+
+            def third(j, acc):  # (gv x z_x) . (z_y x dp/dq_w), (x, y, w) the sorted (a, j, b)
+                x, w = jnp.minimum(a, j), jnp.maximum(b, j)
+                y = a + j + b - x - w
+                return acc + io.qd(j) * _dot(io.w(x, _GZ), _cross(io.w(y, _Z), io.w(w, _JP)))
+
+            t3 = jax.lax.fori_loop(0, N_JOINTS, third, jnp.zeros_like(ry[0]))
+            JxyHa, dna, dnb, Jrya, Jrza = io.w(a, _JXYH, 2), io.w(a, _DN), io.w(b, _DN), io.w(a, _JRY), io.w(a, _JRZ)
+            hqq = (_dot(L2, gp) + _dot(_cross(za, Jryb), gry) + _dot(_cross(za, Jrzb), grz) + t3
+                   + (JxyHa[0] * Jpb[0] + JxyHa[1] * Jpb[1])
+                   + we[1] * (_dot(dna, Jrzb) + _dot(dnb, Jrza))
+                   + we[4] * (_dot(Jrya, io.w(b, _JV)) + _dot(Jryb, io.w(a, _JV))))
+            cik = we[4] * (_dot(io.w(i, _JRY), io.w(kk, _JP)) + _dot(L2, ry))
+            io.out("S", hqq, i, kk)
+            io.out("S", cik, i, N_JOINTS + kk)
+            io.out("S", cik, N_JOINTS + kk, i)
+            io.out("S", 0.0, N_JOINTS + i, N_JOINTS + kk)
+            return carry
+
+        return jax.lax.fori_loop(0, N_JOINTS, entry, carry)
+
+    jax.lax.fori_loop(0, N_JOINTS, row, 0)
 
 
 # --------------------------------------------------------------------------
@@ -274,21 +337,22 @@ def _surface_inputs(kind: str, surf):
     return jnp.stack([surf.h, surf.x0, surf.y0]), surf.coef, ("ground_truth", nx, ny)
 
 
-def _jet_fn(layout, sc, cols, off: int = 0):
+def _jet_fn(layout, sc, col, coef_shape, off: int):
     """The jet (x, y) -> (s, g, H, T) of the surface that ``layout`` describes,
-    reading scalars ``sc(i)`` from offset ``off`` and coefficient columns ``cols``."""
+    reading scalars ``sc(i)`` (i static or traced) from offset ``off`` and
+    coefficient columns ``col(j)`` of a (nx, ny) = ``coef_shape`` matrix."""
     kind = layout[0]
     if kind == "quadratic":
         th = [sc(off + i) for i in range(6)]
         return lambda x, y: _jet_quadratic(th, x, y)
     if kind == "rbfn":
         n = layout[1]
-        a, eps, cx, cy = ([sc(off + b * n + i) for i in range(n)] for b in range(4))
-        return lambda x, y: _jet_rbfn(a, eps, cx, cy, x, y)
+        return lambda x, y: _jet_rbfn(lambda i: tuple(sc(off + b * n + i) for b in range(4)), n, x, y)
     if kind == "ground_truth":
         h, x0, y0 = sc(off), sc(off + 1), sc(off + 2)
-        return lambda x, y: _jet_bspline(cols(), h, x0, y0, x, y)
-    fns = [(_jet_fn(l_, sc, cols, off + o), models.KINDS.index(k)) for k, (o, l_) in layout[1]]
+        nx, ny = coef_shape
+        return lambda x, y: _jet_bspline(col, ny, pl.next_power_of_2(nx), h, x0, y0, x, y)
+    fns = [(_jet_fn(l_, sc, col, coef_shape, off + o), models.KINDS.index(k)) for k, (o, l_) in layout[1]]
     idx = sc(off)
 
     def mixed(x, y):
@@ -305,71 +369,87 @@ def _jet_fn(layout, sc, cols, off: int = 0):
 # The kernel and its wrapper
 # --------------------------------------------------------------------------
 
-_FRAME = 19  # scalars before the surface's: Rf (9), t (3), weights (5), x_ref, v_ref
+# The scalars before the surface's: Rf (9), t (3), weights (5), x_ref, v_ref,
+# task_offset, then per DH link a, d, cos alpha, sin alpha (6 each).
+_DH = 20
+_FRAME = _DH + 4 * N_JOINTS
 
 
-def _kernel(*refs, n: int, block: int, layout, nx: int, robot, tool, curvature: bool, has_coef: bool):
-    if has_coef:
-        X_ref, m_ref, P_ref, C_ref = refs[:4]
-        outs = refs[4:]
-    else:
-        X_ref, m_ref, P_ref = refs[:3]
-        C_ref, outs = None, refs[3:]
-    rows = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
-    live = rows < n
-    rs = pl.ds(pl.program_id(0) * block, block)
-    from jax.experimental.pallas import triton as pltriton
+def _scalars(frame, task, robot: RobotConfig, tool: ToolConfig, vec):
+    consts = [tool.task_offset] + list(robot.a) + list(robot.d) + [math.cos(a) for a in robot.alpha] + [
+        math.sin(a) for a in robot.alpha]
+    return jnp.concatenate([frame.R.reshape(9), frame.t, task.weights, task.x_ref.reshape(1), task.v_ref.reshape(1),
+                            jnp.asarray(consts), vec])
 
-    def load(ref, *idx):
-        return pltriton.load(ref.at[(rs,) + tuple(jnp.int32(i) for i in idx)], mask=live, other=0.0)
 
-    def store(ref, val, *idx):
-        val = jnp.broadcast_to(jnp.asarray(val, X_ref.dtype), (block,))
-        pltriton.store(ref.at[(rs,) + tuple(jnp.int32(i) for i in idx)], val, mask=live)
+class _IO:
+    """A program's loads and stores: its block of stages (rows of every
+    stage-major ref), masked beyond the horizon; indices static or traced."""
 
-    def sc(i):
-        return P_ref[i]
+    def __init__(self, refs, n: int, block: int, barrier):
+        from jax.experimental.pallas import triton as pltriton
 
-    def cols():
+        self._pt = pltriton
+        self.refs = refs
+        self.rs = pl.ds(pl.program_id(0) * block, block)
+        self.live = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0) < n
+        self.block = block
+        self.barrier = barrier
+
+    @staticmethod
+    def ix(i):
+        return jnp.int32(i) if isinstance(i, int) else i.astype(jnp.int32)
+
+    def load(self, name, *idx):
+        ref = self.refs[name]
+        return self._pt.load(ref.at[(self.rs,) + tuple(map(self.ix, idx))], mask=self.live, other=0.0)
+
+    def out(self, name, val, *idx):
+        ref = self.refs[name]
+        val = jnp.broadcast_to(jnp.asarray(val, ref.dtype), (self.block,))
+        self._pt.store(ref.at[(self.rs,) + tuple(map(self.ix, idx))], val, mask=self.live)
+
+    def scalar(self, i):
+        return self.refs["P"][self.ix(i)]
+
+    def column(self, j, nx: int):
+        """Column j of the coefficient matrix, (next power of two of nx,), zero-padded."""
         nxp = pl.next_power_of_2(nx)
         ii = jax.lax.broadcasted_iota(jnp.int32, (nxp,), 0)
-        return [pltriton.load(C_ref.at[pl.ds(jnp.int32(0), nxp), jnp.int32(j)], mask=ii < nx, other=0.0)
-                for j in range(C_ref.shape[1])]
+        return self._pt.load(self.refs["C"].at[pl.ds(jnp.int32(0), nxp), self.ix(j)], mask=ii < nx, other=0.0)
 
-    x = [load(X_ref, i) for i in range(12)]
-    mk = pltriton.load(m_ref.at[rs], mask=live, other=0.0)
+    def qd(self, j):
+        return self.load("X", N_JOINTS + j)
+
+    def w(self, j, off, size: int = 3):
+        return tuple(self.load("W", j * _PER_JOINT + off + m) for m in range(size))
+
+    def set_w(self, j, off, vec):
+        for m, val in enumerate(vec):
+            self.out("W", val, j * _PER_JOINT + off + m)
+
+
+def _kernel(*refs, n: int, block: int, layout, coef_shape, outputs: str, barrier):
+    names = ["X", "m", "P"] + (["C"] if coef_shape else []) + ["E", "J", "S"][:len(outputs)] + ["W"]
+    io = _IO(dict(zip(names, refs)), n, block, barrier)
+    sc = io.scalar
+    x = [io.load("X", i) for i in range(12)]
     prm = {"Rf": [[sc(3 * r + c) for c in range(3)] for r in range(3)], "t": [sc(9 + i) for i in range(3)],
-           "x_ref": sc(17), "v_ref": sc(18)}
-    wm = [mk * sc(12 + i) for i in range(N_TASKS)]
-    e, de_dq, de5_dqd, Hqq, C = _stage(x, wm, prm, _jet_fn(layout, sc, cols, _FRAME), robot, tool, curvature)
-    E_ref = outs[0]
+           "x_ref": sc(17), "v_ref": sc(18), "task_offset": sc(19),
+           "dh": lambda i, k: sc(_DH + k * N_JOINTS + i)}
+    jet = _jet_fn(layout, sc, lambda j: io.column(j, coef_shape[0]), coef_shape, _FRAME)
+    e, k = _errors(io, x, prm, jet)
     for i in range(N_TASKS):
-        store(E_ref, e[i], i)
-    if len(outs) == 1:
+        io.out("E", e[i], i)
+    if outputs == "e":
         return
-    J_ref = outs[1]
-    for i in range(N_TASKS):
-        for j in range(12):
-            val = de_dq[i][j] if j < 6 else (de5_dqd[j - 6] if i == 4 else 0.0)
-            store(J_ref, val, i, j)
-    if not curvature:
-        return
-    S_ref = outs[2]
-    for i in range(12):
-        for j in range(12):
-            if i < 6 and j < 6:
-                val = Hqq[(min(i, j), max(i, j))]
-            elif i < 6:
-                val = C[(i, j - 6)]
-            elif j < 6:
-                val = C[(j, i - 6)]
-            else:
-                val = 0.0
-            store(S_ref, val, i, j)
-
-
-def _on_gpu() -> bool:
-    return jax.default_backend() == "gpu"
+    curvature = outputs == "ejs"
+    mk = io._pt.load(io.refs["m"].at[io.rs], mask=io.live, other=0.0)
+    c = _curvature_terms(e, [mk * sc(12 + i) for i in range(N_TASKS)] if curvature else None, k)
+    _joint_loop(io, k, c, curvature)
+    if curvature:
+        io.barrier()  # the pair loop reads what the joint loop stored
+        _pair_loop(io, k, c)
 
 
 @functools.partial(jax.jit, static_argnames=("kind", "robot", "tool", "outputs", "block", "num_warps",
@@ -394,21 +474,24 @@ def stage_derivatives_fused(kind: str, surf, frame, task, mask, X, robot: RobotC
     if block < 1 or block & (block - 1):
         raise ValueError(f"block must be a power of two, got {block}")
     if interpret is None:
-        interpret = not _on_gpu()
+        interpret = jax.default_backend() != "gpu"
     N = X.shape[0]
     f64 = X.dtype
     vec, coef, layout = _surface_inputs(kind, surf)
-    P = jnp.concatenate([frame.R.reshape(9), frame.t, task.weights, task.x_ref.reshape(1),
-                         task.v_ref.reshape(1), vec]).astype(f64)
+    P = _scalars(frame, task, robot, tool, vec).astype(f64)
     shapes = [(N, N_TASKS), (N, N_TASKS, 12), (N, 12, 12)][:len(outputs)]
-    params = {}
-    if not interpret:
+    shapes.append((N, N_JOINTS * _PER_JOINT))  # the loops' scratch
+    if interpret:
+        barrier, params = (lambda: None), {}  # noqa: E731  (sequential semantics)
+    else:
         from jax.experimental.pallas import triton as pltriton
 
+        barrier = pltriton.debug_barrier
         params = {"compiler_params": pltriton.CompilerParams(num_warps=num_warps, num_stages=1)}
     args = (X, mask.astype(f64), P) + ((coef,) if coef is not None else ())
-    kern = functools.partial(_kernel, n=N, block=block, layout=layout, nx=0 if coef is None else coef.shape[0],
-                             robot=robot, tool=tool, curvature=outputs == "ejs", has_coef=coef is not None)
-    out = pl.pallas_call(kern, out_shape=tuple(jax.ShapeDtypeStruct(s, f64) for s in shapes),
+    kern = functools.partial(_kernel, n=N, block=block, layout=layout,
+                             coef_shape=None if coef is None else tuple(coef.shape), outputs=outputs,
+                             barrier=barrier)
+    out = pl.pallas_call(kern, out_shape=tuple(jax.ShapeDtypeStruct(s_, f64) for s_ in shapes),
                          grid=(pl.cdiv(N, block),), interpret=interpret, name="jaxsf_tasks", **params)(*args)
-    return out[0] if outputs == "e" else tuple(out)
+    return out[0] if outputs == "e" else tuple(out[:len(outputs)])
