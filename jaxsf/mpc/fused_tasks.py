@@ -158,13 +158,14 @@ _ZW, _OW, _Z, _JP, _JRY, _JRZ, _DN, _JV, _JXYH, _GZ = 0, 3, 6, 9, 12, 15, 18, 21
 _PER_JOINT = 29
 
 
-def _kinematics(io, x, prm):
+def _kinematics(io, prm):
     """The task pose (R, p) in the world and, per joint (stored), z_j, o_j
     (:func:`jaxsf.robot.kinematics.joint_axes`), by a bounded loop over the
     six DH links; then per joint, in the surface frame, z_j, dp/dq_j,
     dr_y/dq_j, dr_z/dq_j (stored) and v = sum_j qd_j dp/dq_j.  Returns
     (p, r_y, r_z, v) in the surface frame."""
-    one, zero = jnp.ones_like(x[0]), jnp.zeros_like(x[0])
+    zero = jnp.zeros((io.block,), io.refs["X"].dtype)
+    one = zero + 1.0
 
     def link(i, c):
         R, p = c
@@ -203,9 +204,9 @@ def _kinematics(io, x, prm):
     return p, ry, rz, v
 
 
-def _errors(io, x, prm, jet):
+def _errors(io, prm, jet):
     """e (5) of one stage per lane and the quantities the derivatives reuse (dict)."""
-    p, ry, rz, v = _kinematics(io, x, prm)
+    p, ry, rz, v = _kinematics(io, prm)
     s, g, Hs, Ts = jet(p[0], p[1])
     rho = jnp.sqrt(1.0 + (g[0] * g[0] + g[1] * g[1]))
     n = (g[0] / rho, g[1] / rho, -1.0 / rho)
@@ -433,18 +434,17 @@ def _kernel(*refs, n: int, block: int, layout, coef_shape, outputs: str, barrier
     names = ["X", "m", "P"] + (["C"] if coef_shape else []) + ["E", "J", "S"][:len(outputs)] + ["W"]
     io = _IO(dict(zip(names, refs)), n, block, barrier)
     sc = io.scalar
-    x = [io.load("X", i) for i in range(12)]
     prm = {"Rf": [[sc(3 * r + c) for c in range(3)] for r in range(3)], "t": [sc(9 + i) for i in range(3)],
            "x_ref": sc(17), "v_ref": sc(18), "task_offset": sc(19),
            "dh": lambda i, k: sc(_DH + k * N_JOINTS + i)}
     jet = _jet_fn(layout, sc, lambda j: io.column(j, coef_shape[0]), coef_shape, _FRAME)
-    e, k = _errors(io, x, prm, jet)
+    e, k = _errors(io, prm, jet)
     for i in range(N_TASKS):
         io.out("E", e[i], i)
     if outputs == "e":
         return
     curvature = outputs == "ejs"
-    mk = io._pt.load(io.refs["m"].at[io.rs], mask=io.live, other=0.0)
+    mk = io.load("m")
     c = _curvature_terms(e, [mk * sc(12 + i) for i in range(N_TASKS)] if curvature else None, k)
     _joint_loop(io, k, c, curvature)
     if curvature:
