@@ -165,10 +165,11 @@ class MPCConfig:
     mu_init: float = 1e-9
     mu_cold: float = 1e-1  # initial barrier parameter of a cold start
     # Linear solver of the barrier QP: "riccati" (the recursion as lax.scan
-    # over the stages; CPUs) or "fused" (the same recursion as one
-    # Pallas/Triton kernel per problem, jaxsf.mpc.fused; NVIDIA GPUs;
-    # elsewhere it runs in Pallas' interpreter, for checking).  Same step up
-    # to round-off.
+    # over the stages, the task derivatives by XLA; CPUs) or "fused" (the
+    # same recursion as one Pallas/Triton kernel per problem,
+    # jaxsf.mpc.fused, and the task errors and derivatives as one kernel,
+    # jaxsf.mpc.fused_tasks; NVIDIA GPUs; elsewhere they run in Pallas'
+    # interpreter, for checking).  Same step up to round-off.
     kkt_solver: str = "riccati"
     # Triton warps per problem of the "fused" kernel (speed only).
     num_warps: int = 2

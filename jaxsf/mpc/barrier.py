@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from jaxsf.config import MPCConfig
 from jaxsf.mpc import ocp as ocp_mod
+from jaxsf.mpc.fused_tasks import stage_derivatives_fused
 from jaxsf.mpc.ocp import NU, NX, OCPData, OCPStatic
 from jaxsf.mpc.riccati import qp_step, reduced_gradient
 
@@ -131,8 +132,26 @@ class IPState(NamedTuple):
 
 def derivatives(pb: Problem, X):
     """(E, J, S) of :class:`IPState` at X (N, 12), in one pass over the
-    kinematics: the next iteration's QP needs all three at the same X."""
+    kinematics: the next iteration's QP needs all three at the same X.
+    Under ``kkt_solver="fused"`` one Pallas kernel computes them
+    (:mod:`jaxsf.mpc.fused_tasks`), else XLA (:func:`jaxsf.mpc.ocp.stage_derivatives`)."""
+    if pb.cfg.kkt_solver == "fused":
+        return _fused(pb, X, "ejs")
     return ocp_mod.stage_derivatives(pb.st, pb.data, X, curvature=True)
+
+
+def errors(pb: Problem, X):
+    """The task errors (N, 5) at X (N, 12), by the same means as :func:`derivatives`."""
+    if pb.cfg.kkt_solver == "fused":
+        return _fused(pb, X, "e")
+    return ocp_mod.stage_errors(pb.st, pb.data, X)
+
+
+def _fused(pb: Problem, X, outputs: str):
+    d, st = pb.data, pb.st
+    with jax.named_scope("sf_ip_derivatives"):
+        return stage_derivatives_fused(st.kind, d.surf, d.frame, d.task, d.mask, X, st.robot, st.tool,
+                                       outputs=outputs)
 
 
 # --------------------------------------------------------------------------
@@ -295,10 +314,18 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     eye = m[:, :, None] * jnp.eye(Q.shape[-1])
     width = _FIT * (pb.bnds[3] - pb.bnds[2])
 
-    def solve_with(delta):
-        """The step with the Hessian shifted by delta I (0.0: exact), and whether it is finite and fits the input box."""
-        dU, dX = qp_step(pb.cfg, pb.st.dt, Q + delta * eye, q, R + delta * m, r, n_active=pb.n_act)
-        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)) & jnp.all(jnp.abs(dU) <= width)
+    def solve_with(delta, gauss_newton=None):
+        """The step with the Hessian shifted by delta I (0.0: exact), or, where
+        ``gauss_newton`` holds, with the Gauss-Newton Hessian; and whether it
+        is usable: finite and, but for the Gauss-Newton step (the last
+        resort), within the input box."""
+        Qd, Rd = Q + delta * eye, R + delta * m
+        if gauss_newton is not None:
+            Qd, Rd = jnp.where(gauss_newton, Q_gn, Qd), jnp.where(gauss_newton, R, Rd)
+        dU, dX = qp_step(pb.cfg, pb.st.dt, Qd, q, Rd, r, n_active=pb.n_act)
+        fits = jnp.all(jnp.abs(dU) <= width)
+        return dU, dX, jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX)) & (
+            fits if gauss_newton is None else gauss_newton | fits)
 
     # A positive definite but nearly singular Hessian (the OCP is nearly
     # flat in u: lambda = 1e-9) gives steps far longer than the input box
@@ -309,18 +336,30 @@ def newton_step(pb: Problem, s: IPState) -> Newton:
     dU, dX, ok = solve_with(0.0)
     grow = jnp.where(s.delta > 0, _DELTA_GROW, _DELTA_GROW_FIRST)
     first = jnp.where(s.delta > 0, jnp.maximum(_DELTA_MIN, _DELTA_DECREASE * s.delta), _DELTA_FIRST)
+    # Tries k = 1.._DELTA_TRIES shift the Hessian.  The GPU path (vmapped
+    # over the batch) makes the Gauss-Newton step try _DELTA_TRIES + 1 of
+    # the loop, which a batch then solves only when one of its problems
+    # needs it, where the branch after the loop below, vmapped, would cost
+    # every iteration one more solve; run by run that branch costs nothing.
+    in_loop = pb.cfg.kkt_solver == "fused"
 
     def next_try(c_):
         k, delta, _, _, _ = c_
         delta = jnp.where(k == 0, first, grow * delta)
-        return (k + 1, delta) + solve_with(delta)
+        return (k + 1, delta) + solve_with(delta, (k == _DELTA_TRIES) if in_loop else None)
 
-    _, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES), next_try,
+    k, delta, dU, dX, ok = jax.lax.while_loop(lambda c_: (~c_[4]) & (c_[0] < _DELTA_TRIES + in_loop), next_try,
                                               (jnp.asarray(0), jnp.asarray(0.0), dU, dX, ok))
-    delta = jnp.where(ok, delta, 0.0)
-    corrected = (delta > 0) | ~ok  # ~ok: the Gauss-Newton Hessian below
-    dU, dX = jax.lax.cond(ok, lambda: (dU, dX), lambda: qp_step(pb.cfg, pb.st.dt, Q_gn, q, R, r, n_active=pb.n_act))
-    ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
+    if in_loop:
+        gauss_newton = k > _DELTA_TRIES
+        delta = jnp.where(ok & ~gauss_newton, delta, 0.0)
+        corrected = (delta > 0) | gauss_newton
+    else:
+        delta = jnp.where(ok, delta, 0.0)
+        corrected = (delta > 0) | ~ok  # ~ok: the Gauss-Newton Hessian below
+        dU, dX = jax.lax.cond(ok, lambda: (dU, dX),
+                              lambda: qp_step(pb.cfg, pb.st.dt, Q_gn, q, R, r, n_active=pb.n_act))
+        ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dX))
     return Newton(jnp.where(ok, dU, 0.0), jnp.where(ok, dX, 0.0), r, q, ok, sl, delta, corrected)
 
 

@@ -34,9 +34,10 @@ written in the sorted joint pair, so it is symmetric to the bit.
 Off a GPU the kernel runs in Pallas' interpreter (plain JAX ops), which is
 how the CPU tests check it against ``task_derivatives``.
 
-The solver does not call it; ``python -m sims.profile_gpu tasks`` measures
-it against XLA (compilation and run time), docs/benchmarks.md has the
-figures.
+The solver calls it under ``MPCConfig.kkt_solver="fused"``
+(:func:`jaxsf.mpc.barrier.derivatives` and :func:`jaxsf.mpc.barrier.errors`);
+``python -m sims.profile_gpu tasks`` measures it against XLA (compilation
+and run time), docs/benchmarks.md has the figures.
 """
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ from jaxsf.surface import models
 
 N_JOINTS = 6
 N_TASKS = 5
-BLOCK = 32  # stages per Triton program (a power of two)
+BLOCK = 16  # stages per Triton program (a power of two)
 
 
 # Per-component algebra on (block,) vectors: a 3-vector is a tuple of three.

@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxsf.mpc import barrier, ocp as ocp_mod
+from jaxsf.mpc import barrier
 from jaxsf.mpc.barrier import IPState, Newton, Problem
 
 _ARMIJO = 1e-4
@@ -68,14 +68,14 @@ def line_search(pb: Problem, s: IPState, nt: Newton, a_p):
     (alpha (), halvings () int), MPCConfig.ls_batch >= 2 trials side by side
     (sequential trials are :func:`line_search_derivatives`).  A problem that
     is done evaluates no trial."""
-    st, data, c, sol = pb.st, pb.data, pb.c, s.sol
+    data, c, sol = pb.data, pb.c, s.sol
     # phi_mu at the iterate from the trials' function: s.E (of the derivatives)
     # rounds differently, and near the solution that alone can fail all trials.
-    phi0, dphi, slack = _armijo_terms(pb, s, nt, ocp_mod.stage_errors(st, data, sol.X))
+    phi0, dphi, slack = _armijo_terms(pb, s, nt, barrier.errors(pb, sol.X))
 
     def trial(a):
         Ut, Xt = sol.U + a * nt.dU, sol.X + a * nt.dX
-        return barrier.merit(data, c, Ut, Xt, ocp_mod.stage_errors(st, data, Xt), sol.mu, pb.bnds)
+        return barrier.merit(data, c, Ut, Xt, barrier.errors(pb, Xt), sol.mu, pb.bnds)
 
     return backtrack(trial, a_p, phi0, dphi, slack, pb.cfg.max_ls, pb.cfg.ls_batch,
                      s.done | (s.it >= pb.cfg.max_iter))

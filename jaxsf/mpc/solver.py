@@ -18,7 +18,8 @@ The OCP has linear time-invariant dynamics and simple bounds, so we use a
   Sigma = z_L/s_L + z_U/s_U the primal-dual barrier Hessian, by a Riccati
   recursion over the stages (:mod:`jaxsf.mpc.riccati`: O(N) with 12 states
   and 6 inputs per stage, instead of O(N^3) dense; on a GPU as one fused
-  kernel per problem, MPCConfig.kkt_solver="fused");
+  kernel per problem, MPCConfig.kkt_solver="fused", which also computes
+  the task errors and derivatives by one kernel, :mod:`jaxsf.mpc.fused_tasks`);
 * globalisation: because the iterates are dynamically feasible, the log-
   barrier function phi_mu itself is an exact merit function; the step is cut
   by the fraction-to-boundary rule (IPOPT's tau = max(0.99, 1 - mu), at
