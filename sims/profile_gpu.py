@@ -14,6 +14,12 @@ Parts (several may be given; each prints lines tagged with its name):
   output's largest entry, both median times and both compilation times, per
   block size and warp count, for the errors alone and for the whole
   derivatives.
+* ``flops``: the floating-point operations of one interior-point iteration
+  of one N = 50 problem at its least work (the derivatives, one QP solve,
+  the errors of one line-search trip of ``--ls-batch`` trials and at the
+  iterate), per model, by XLA's cost analysis of the XLA forms
+  (:func:`iteration_flops`); ``trace`` divides the batch's by its device
+  time, a roofline-style rate to set against the card's FP64 peak.
 * ``loop``: one padded program per model (vmapped, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
@@ -49,8 +55,9 @@ from typing import Dict
 import numpy as np
 
 from sims.common import KKT_CHOICES, kkt_solver
+from sims.flops import flops, iteration_flops, task_batch
 
-PARTS = ("fused", "tasks", "loop", "trace")
+PARTS = ("fused", "tasks", "flops", "loop", "trace")
 
 
 def read_trace(path: str) -> list:
@@ -247,43 +254,6 @@ def fused(batch: int = 270, N: int = 50):
         print(f"fused ragged failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
 
 
-def _tree_stack(items):
-    import jax
-    import jax.numpy as jnp
-
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
-
-
-def _task_batch(batch: int, N: int):
-    """A batch of mixed-model OCP data (a third of each model, surfaces with
-    structure) and states near the start pose, (data, X (batch, N, 12))."""
-    import jax.numpy as jnp
-
-    from jaxsf import config
-    from jaxsf.mpc import ocp, tasks
-    from jaxsf.surface import models, spline
-
-    cfg = config.default_config()
-    rng = np.random.default_rng(0)
-    frame = spline.surface_frame(cfg.surface)
-    x0, _ = tasks.start_state(spline.make_bspline(0, cfg.surface), frame, cfg)
-    X = np.concatenate([np.asarray(x0[:6]) + rng.uniform(-0.1, 0.1, (batch, N, 6)),
-                        rng.uniform(-1.0, 1.0, (batch, N, 6))], axis=-1)
-    p = np.asarray(frame.to_surface_point(jnp.asarray(X[0, 0, :3])))  # near the surface point under the tool
-    surfs = []
-    for b in range(batch):
-        m = models.mixed_params(b % 3, spline.make_bspline(b % 10, cfg.surface), cfg.estimator.n_rbf)
-        m = m._replace(quadratic=models.QuadraticParams(jnp.asarray(rng.uniform(-0.5, 0.5, 6))),
-                       rbfn=models.RBFNParams(jnp.asarray(rng.uniform(-0.05, 0.05, 5)),
-                                              jnp.asarray(rng.uniform(3.0, 10.0, 5)),
-                                              jnp.asarray(p[:2] + rng.uniform(-0.1, 0.1, (5, 2)))))
-        surfs.append(m)
-    surf = _tree_stack(surfs)
-    data = ocp.OCPData(jnp.asarray(X[:, 0]), surf, _tree_stack([frame] * batch),
-                       _tree_stack([tasks.task_params(cfg.task)] * batch), jnp.ones((batch, N)))
-    return cfg, data, jnp.asarray(X)
-
-
 def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2, 4)):
     """The fused task-derivative kernel against XLA's stage_derivatives on
     the sweep's batch: per output set, block size and warp count a line with
@@ -295,7 +265,7 @@ def tasks_kernel(batch: int = 270, N: int = 50, blocks=(16, 32, 64), warps=(1, 2
     from jaxsf.mpc import ocp
     from jaxsf.mpc.fused_tasks import stage_derivatives_fused
 
-    cfg, data, X = _task_batch(batch, N)
+    cfg, data, X = task_batch(batch, N)
     st = ocp.OCPStatic("mixed", N, cfg.sim.dt, cfg.robot, cfg.tool)
 
     def compiled(fn):
@@ -394,6 +364,13 @@ def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, vmap: 
     print(f"trace {model} {_label(mpc)}: {steps} steps, wall {1e3 * wall:.1f} ms (profiler on), iterations"
           f" ({'largest per step' if vmap else 'all runs'})"
           f" {mx}; device events {agg['device_events']}, device busy {agg['device_busy_us'] / 1e3:.1f} ms")
+    kinds = [m for m in ("ground_truth", "quadratic", "rbfn") if model in (m, "mixed")]
+    per = iteration_flops(ls_batch=mpc.get("ls_batch", 1))
+    solves = it.shape[0] * mx if vmap else mx  # vmapped, every run does the largest count
+    fl = solves * np.mean([per[k]["total"] for k in kinds])
+    busy = agg["device_busy_us"] * 1e6  # us -> ps: flop / ps is TFLOP/s
+    print(f"trace {model}: {fl / 1e9:.2f} GFLOP at least ({solves} problem-iterations, flops part), TFLOP/s"
+          f" {fl / busy if busy else float('nan'):.3f} of device time, {fl / (wall * 1e12):.3f} of wall")
     for p, t, c, us in agg["threads"][:6]:
         print(f"trace thread {p[:30]:30s} {t[:45]:45s} {c:8d} events {us / 1e3:9.1f} ms")
     for name, c, us in agg["kernels"][:top]:
@@ -437,6 +414,8 @@ def main(argv=None):
             fused()
         elif part == "tasks":
             tasks_kernel()
+        elif part == "flops":
+            flops(args.ls_batch)
         elif part == "loop":
             loop(args.models, mpc, vmap=not args.run_by_run, seeds=args.seeds)
         else:

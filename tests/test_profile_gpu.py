@@ -149,3 +149,23 @@ def test_tasks_part_compares_the_kernel_with_xla(capsys):
     assert [ln.split()[1] for ln in lines] == ["e", "ejs"]
     diffs = [float(d) for ln in lines for d in re.findall(r"rel diff ([0-9.e+-]+)", ln)]
     assert len(diffs) == 2 and max(diffs) < 1e-13
+
+
+def test_iteration_flops_count_every_stage():
+    """The flop counts behind the roofline rates: the stage-wise parts grow
+    with the horizon as the stages do (XLA's analysis counts a vmapped
+    stage function per stage, and the Riccati recursion is its per-stage
+    count times N), the parts add up, and the B-spline's jets cost more
+    than the quadratic's."""
+    from sims.flops import iteration_flops
+
+    a, b = iteration_flops(N=5, ls_batch=4), iteration_flops(N=10, ls_batch=4)
+    assert set(a) == {"ground_truth", "quadratic", "rbfn"}
+    for kind in a:
+        for part in ("derivatives", "errors", "riccati"):
+            assert a[kind][part] > 0 and abs(b[kind][part] / a[kind][part] - 2.0) < 0.02, (kind, part)
+        assert a[kind]["total"] == sum(a[kind][p] for p in ("derivatives", "errors", "riccati"))
+    assert a["ground_truth"]["derivatives"] > 2 * a["quadratic"]["derivatives"]
+    # Five line-search evaluations of the errors: (1 + ls_batch) times one.
+    one = iteration_flops(N=5, ls_batch=1)
+    assert abs(a["quadratic"]["errors"] / one["quadratic"]["errors"] - 2.5) < 1e-12
