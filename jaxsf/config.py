@@ -171,7 +171,7 @@ class MPCConfig:
     # jaxsf.mpc.fused_tasks; NVIDIA GPUs; elsewhere they run in Pallas'
     # interpreter, for checking).  Same step up to round-off.
     kkt_solver: str = "riccati"
-    # Triton warps per problem of the "fused" kernel (speed only).
+    # Triton warps per problem of the fused Riccati kernel (speed only).
     num_warps: int = 2
     # Armijo trials evaluated side by side per line-search loop iteration
     # (speed only: the step taken is the same, the first of a_p 2^-k,
