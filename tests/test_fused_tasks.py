@@ -95,6 +95,33 @@ def test_block_sizes_and_vmap_agree():
             _same(u, v[k])
 
 
+def test_nested_vmap_as_the_gpu_sweep():
+    """The GPU sweep's forms: the errors at the line search's trial points
+    (inner vmap, the problem's surface and mask shared) of every problem of
+    a batch (outer vmap, each problem its own surface, mask and states), and
+    the whole derivatives of the batch; each equals its problem computed
+    alone."""
+    frame = FRAMES["identity"]
+    surfs = [_mixed(i, frame) for i in range(3)]
+    Xs = jnp.stack([jnp.asarray(states(n=N, seed=s)) for s in range(3)])
+    dX = jnp.asarray(np.random.default_rng(5).normal(0.0, 0.05, Xs.shape))
+    masks = jnp.stack([(jnp.arange(N) < n).astype(jnp.float64) for n in (30, 5, N)])
+    a = jnp.asarray([1.0, 0.5, 0.25, 0.125])
+
+    def fused(s, m, x, outputs):
+        return stage_derivatives_fused("mixed", s, frame, TASK, m, x, ROBOT, TOOL, outputs=outputs, block=BLOCK)
+
+    surf = jax.tree.map(lambda *xs: jnp.stack(xs), *surfs)
+    trials = jax.vmap(lambda s, m, x, d: jax.vmap(lambda t: fused(s, m, x + t * d, "e"))(a))(surf, masks, Xs, dX)
+    whole = jax.vmap(lambda s, m, x: fused(s, m, x, "ejs"))(surf, masks, Xs)
+    for k in range(3):
+        for t in range(len(a)):
+            _same(trials[k, t], fused(surfs[k], masks[k], Xs[k] + a[t] * dX[k], "e"))
+        for u, v in zip(whole, fused(surfs[k], masks[k], Xs[k], "ejs")):
+            _same(u[k], v)
+    assert np.all(np.asarray(whole[2][1, 5:]) == 0.0)  # the second problem's own padding stages
+
+
 @pytest.mark.parametrize("kw,match", [({"outputs": "js"}, "outputs"), ({"block": 24}, "block")])
 def test_bad_arguments(kw, match):
     frame, surf, X = _case("quadratic", "identity", None)

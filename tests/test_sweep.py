@@ -435,3 +435,28 @@ def test_atomic_writes_are_readable_like_any_new_file(tmp_path):
     mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
     assert mode(tmp_path / "a.json") == mode(tmp_path / "b.json")
     assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
+
+
+def test_gpu_program_with_the_fused_kernels_equals_the_xla_one():
+    """The GPU sweep's program (vmapped, every model in one mixed program,
+    padded horizons, ls_batch 4) with kkt_solver="fused" (the Riccati and
+    task kernels, in Pallas' interpreter here) against the same program
+    with XLA's recursion and derivatives: 20-step closed loops of every
+    model agree to 1e-10 in the states and in J (measured: ~2e-16; the loop
+    has not yet amplified round-off), the same iterations, every solve converged."""
+    cfg = _cfg(0.2)
+    sweep = jaxsf.SweepConfig(seeds=(3,), models=tuple(jaxsf.config.MODEL_KINDS), horizons=(2, 5))
+    logs = []
+    for kkt in ("riccati", "fused"):
+        c = cfg.replace(mpc=dataclasses.replace(cfg.mpc, kkt_solver=kkt, ls_batch=4))
+        (group,) = sw.plan(sweep, c, True)
+        assert group.static.kind == "mixed"
+        runs = sw.build_runs(group, c, n_pad_to=1)
+        _, (log,) = sw.make_advance((group,), 20, True)((runs,), sw.make_init((group,), True)((runs,)))
+        logs.append(jax.tree.map(np.asarray, log))
+    xla, fused = logs
+    assert np.max(np.abs(fused.x - xla.x)) <= 1e-10
+    J_x, J_f = xla.cost.sum(axis=1), fused.cost.sum(axis=1)
+    assert np.all(np.abs(J_f - J_x) <= 1e-10 * J_x)
+    np.testing.assert_array_equal(fused.mpc_iterations, xla.mpc_iterations)
+    assert np.all(fused.mpc_status == 0) and np.all(xla.mpc_status == 0)
