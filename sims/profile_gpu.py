@@ -23,7 +23,8 @@ Parts (several may be given; each prints lines tagged with its name):
 * ``loop``: one padded program per model (vmapped, the GPU
   sweep's program), 25 closed-loop steps after a compiling 25: ms per step,
   interior-point iterations per step (the vmapped loop runs the *largest*
-  count of its batch), ms per such iteration.
+  count of its batch), ms per such iteration, and the sequential depth of
+  those steps (:func:`sequential_depth`): lockstep against each run alone.
 * ``trace``: a ``jax.profiler`` trace of 5 steps of the first model's padded
   program; device kernel time summed by kernel name (:func:`aggregate_trace`)
   against the wall time, i.e. whether the step is bound by kernel time or by
@@ -320,6 +321,24 @@ def _label(mpc: Dict) -> str:
     return f"{mpc['kkt_solver']} ls{mpc.get('ls_batch', 1)}"
 
 
+def sequential_depth(iterations) -> Dict[str, float]:
+    """The interior-point iterations a batch's steps run one after another.
+
+    ``iterations``: (runs, steps) integer counts, each run's per control step.
+    ``lockstep``: the sum over steps of the batch's largest count (the vmapped
+    loop waits for its slowest problem every step); ``slowest_run`` and
+    ``median_run``: the largest and median per-run sums, the depth if every run
+    advanced its own closed loop (one run per thread block); ``ratio``:
+    lockstep over slowest_run."""
+    it = np.asarray(iterations)
+    if it.ndim != 2 or it.shape[0] < 1 or it.shape[1] < 1:
+        raise ValueError(f"iterations must be a (runs, steps) array with both >= 1, got shape {it.shape}")
+    lockstep = float(it.max(axis=0).sum())
+    per_run = it.sum(axis=1)
+    return {"lockstep": lockstep, "slowest_run": float(per_run.max()), "median_run": float(np.median(per_run)),
+            "ratio": lockstep / max(float(per_run.max()), 1.0)}
+
+
 def loop(models, mpc: Dict, chunk: int = 25, vmap: bool = True, seeds=None):
     """``mpc``: MPCConfig fields (kkt_solver, num_warps, ls_batch)."""
     import jax
@@ -337,6 +356,10 @@ def loop(models, mpc: Dict, chunk: int = 25, vmap: bool = True, seeds=None):
         print(f"loop {_label(mpc)} {model}: {it.shape[0]} runs, compile + first {t_first:.1f} s; {1e3 * t / chunk:.2f} ms/step;"
               f" largest iterations/step {mx / chunk:.1f} (mean {it.mean():.1f}); {1e3 * t / mx:.3f} ms per iteration",
               flush=True)
+        d = sequential_depth(it)
+        print(f"loop {_label(mpc)} {model}: sequential iterations over {chunk} steps: {d['lockstep']:.0f} in lockstep,"
+              f" {d['slowest_run']:.0f} for the slowest run alone (median run {d['median_run']:.0f}),"
+              f" ratio {d['ratio']:.2f}", flush=True)
 
 
 def trace(model: str, mpc: Dict, out: str, steps: int = 5, top: int = 20, vmap: bool = True, seeds=None):

@@ -5,6 +5,7 @@ events found."""
 import gzip
 import json
 
+import numpy as np
 import pytest
 
 from sims.profile_gpu import aggregate_scopes, aggregate_trace, hlo_scopes
@@ -169,3 +170,17 @@ def test_iteration_flops_count_every_stage():
     # Five line-search evaluations of the errors: (1 + ls_batch) times one.
     one = iteration_flops(N=5, ls_batch=1)
     assert abs(a["quadratic"]["errors"] / one["quadratic"]["errors"] - 2.5) < 1e-12
+
+
+def test_sequential_depth_takes_each_steps_slowest_run():
+    """Lockstep depth sums each step's largest count; a run alone sums its
+    own; a bad shape is refused before any work."""
+    from sims.profile_gpu import sequential_depth
+
+    it = np.array([[3, 3, 3], [1, 2, 1], [0, 0, 8]])  # (runs, steps)
+    d = sequential_depth(it)
+    assert d["lockstep"] == 3 + 3 + 8
+    assert d["slowest_run"] == 9 and d["median_run"] == 8
+    assert d["ratio"] == pytest.approx(14 / 9)
+    with pytest.raises(ValueError, match="iterations"):
+        sequential_depth(np.arange(3))
