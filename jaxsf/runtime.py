@@ -25,7 +25,7 @@ so for the test session):
     (``--xla_cpu_multi_thread_eigen=false``), as single-instance benchmarks
     against single-threaded solvers need.
   - ``gpu``: XLA:GPU runs while loops and conditionals inside command
-    buffers (a loop trip no longer returns to the host for its condition).
+    buffers (a loop trip does not return to the host for its condition).
 
 * ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` unless set (``gpu``): the sweep
   needs a fraction of a GiB, and reserving 75 % of the card costs start-up time.

@@ -1,10 +1,10 @@
-"""OCPs of the rough-surface sweep where the interior-point SQP used to stop
-at its iteration limit, solved again and compared with IPOPT.
+"""OCPs of the rough-surface sweep where an interior-point SQP without the
+safeguards below stops at its iteration limit, solved and compared with IPOPT.
 
 tests/data/stalled_ocps.npz holds nine OCPs (state, surface or estimate,
 warm start) recorded from the closed loop of ``python -m sims.sweep
---amplitude 0.10`` at the steps whose solves took all ``max_iter`` = 60
-iterations: ground truth at N = 20 (surfaces 1 and 9), N = 30 (surface 8,
+--amplitude 0.10`` at the steps where such a solver takes all ``max_iter``
+= 60 iterations: ground truth at N = 20 (surfaces 1 and 9), N = 30 (surface 8,
 three steps) and N = 50 (surfaces 3 and 8), the quadratic model at N = 50
 (surface 8) and the RBFN at N = 30 (surface 6).  At these states the exact
 Hessian is indefinite near the optimum and one input sits against its
