@@ -352,11 +352,11 @@ def loop(models, mpc: Dict, chunk: int = 25, vmap: bool = True, seeds=None):
         s, logs = jax.block_until_ready(adv((runs,), s))
         t = time.perf_counter() - t0
         it = np.asarray(logs[0].mpc_iterations)  # (runs, steps)
-        mx = it.max(axis=0).sum()
+        d = sequential_depth(it)
+        mx = d["lockstep"]
         print(f"loop {_label(mpc)} {model}: {it.shape[0]} runs, compile + first {t_first:.1f} s; {1e3 * t / chunk:.2f} ms/step;"
               f" largest iterations/step {mx / chunk:.1f} (mean {it.mean():.1f}); {1e3 * t / mx:.3f} ms per iteration",
               flush=True)
-        d = sequential_depth(it)
         print(f"loop {_label(mpc)} {model}: sequential iterations over {chunk} steps: {d['lockstep']:.0f} in lockstep,"
               f" {d['slowest_run']:.0f} for the slowest run alone (median run {d['median_run']:.0f}),"
               f" ratio {d['ratio']:.2f}", flush=True)
